@@ -1,0 +1,36 @@
+# Two commands from a fresh clone:  `make demo` (set up + one Stanley lap)  and  `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TRACKS ?= $(abspath ../shared/tracks)
+export GLC_TRACKS_DIR ?= $(TRACKS)
+
+.PHONY: setup demo test test-all bench clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip
+
+# The CPU build of torch first (requirements-cpu.txt), then the project with its test extras.
+$(VENV)/.installed: $(BIN)/python pyproject.toml requirements-cpu.txt
+	$(BIN)/pip install -r requirements-cpu.txt
+	$(BIN)/pip install -e '.[test]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+demo: setup
+	$(BIN)/python launch/run.py controller=stanley track=kyalami perturb=none
+
+# The test command (CI runs this): the whole suite but the `slow` tests.
+test: setup
+	$(BIN)/python -m pytest -m "not slow" -q
+
+test-all: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/python benchmarks/bench_plants.py
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

@@ -1,0 +1,6 @@
+defaults:
+  - schema_logger
+  - _self_
+results_json: true
+trace_csv: true
+mcap: true

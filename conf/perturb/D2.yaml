@@ -1,0 +1,4 @@
+defaults:
+  - schema_perturb
+  - _self_
+name: D2

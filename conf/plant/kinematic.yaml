@@ -1,0 +1,4 @@
+defaults:
+  - schema_plant
+  - _self_
+name: kinematic

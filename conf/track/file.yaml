@@ -1,0 +1,6 @@
+# Any track file: python launch/run.py track=file track.path=/some/circuit.xodr
+defaults:
+  - schema_track
+  - _self_
+name: file
+path: ???

@@ -1,0 +1,4 @@
+defaults:
+  - schema_track
+  - _self_
+name: kyalami

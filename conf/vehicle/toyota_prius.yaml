@@ -1,0 +1,5 @@
+defaults:
+  - schema_vehicle
+  - _self_
+name: toyota_prius
+overrides: {}

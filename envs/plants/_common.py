@@ -1,0 +1,121 @@
+"""Shared pieces of the torch plants: ops namespaces, the steering actuator, integrator drivers.
+
+Each torch plant writes its per-step maths once, generic over an ``ops`` namespace, and runs it
+either on ``[B]`` tensors (``TORCH``; batched, optionally ``torch.compile``d) or, for a handful of
+cars, on python floats row by row (``MATH``): at B = 1 eager torch costs ~3-5 us per op and a
+4-substep RK4 step needs ~1000 ops, while the same maths on floats is ~10x cheaper. Both paths
+evaluate the same expressions (tests hold them equal to 1e-12).
+"""
+from __future__ import annotations
+
+import math
+import os
+from types import SimpleNamespace
+from typing import Callable, Sequence
+
+import torch
+
+
+def _clamp_f(x: float, lo: float, hi: float) -> float:
+    # NaN passes through (comparisons are False), as torch.clamp does
+    return lo if x < lo else (hi if x > hi else x)
+
+
+def _tanh_f(x: float) -> float:
+    return math.tanh(x)
+
+
+TORCH = SimpleNamespace(sin=torch.sin, cos=torch.cos, tan=torch.tan, atan=torch.atan, tanh=torch.tanh,
+                        sqrt=torch.sqrt, exp=torch.exp, abs=torch.abs,
+                        clamp=lambda x, lo, hi: torch.clamp(x, lo, hi),
+                        clamp_min=lambda x, lo: torch.clamp(x, min=lo),
+                        minimum=torch.minimum,
+                        # 1 - exp(-h / tau): tau = 0 -> exp(-inf) = 0 -> 1 (no lag)
+                        lag_gain=lambda h, tau: 1.0 - torch.exp(-h / tau))
+MATH = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan, tanh=_tanh_f,
+                       sqrt=lambda x: math.sqrt(x) if x > 0.0 else (0.0 if x == 0.0 else math.nan),
+                       exp=lambda x: math.exp(x) if x > -745.0 else 0.0, abs=abs,
+                       clamp=_clamp_f, clamp_min=lambda x, lo: lo if x < lo else x,
+                       minimum=lambda a, b: b if b < a else a,
+                       lag_gain=lambda h, tau: 1.0 - math.exp(-h / tau) if tau > 0.0 else 1.0)
+
+#: Up to this many rows, eager (non-compiled) plants step row by row on python floats.
+MATH_PATH_MAX_B = 16
+
+
+def compile_requested(flag: bool | None) -> bool:
+    """The constructor flag if given, else the environment variable GLC_COMPILE=1."""
+    if flag is not None:
+        return bool(flag)
+    return os.environ.get("GLC_COMPILE", "0").strip().lower() in ("1", "true", "yes", "on")
+
+
+def steer_actuator(ops, steer, cmd, lag_gain, rate_step):
+    """Advance the applied road-wheel angle over one substep of length h.
+
+    ``lag_gain = 1 - exp(-h / tau)`` (exact first-order lag; tau = 0 gives 1, i.e. no lag);
+    ``rate_step = steer_rate_max * h``. ``cmd`` is already saturated to +-steer_max, so the result
+    stays inside the limit (it moves from ``steer`` towards ``cmd``).
+    """
+    return steer + ops.clamp((cmd - steer) * lag_gain, -rate_step, rate_step)
+
+
+def rk4_tuple(f: Callable[[Sequence[float]], Sequence[float]], s: Sequence[float], h: float) -> list[float]:
+    """One RK4 step on a tuple of floats (the MATH path)."""
+    k1 = f(s)
+    k2 = f([a + 0.5 * h * b for a, b in zip(s, k1)])
+    k3 = f([a + 0.5 * h * b for a, b in zip(s, k2)])
+    k4 = f([a + h * b for a, b in zip(s, k3)])
+    h6 = h / 6.0
+    return [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+
+
+def euler_tuple(f, s, h):
+    return [a + h * b for a, b in zip(s, f(s))]
+
+
+def rk4_tensor(f: Callable[[torch.Tensor], torch.Tensor], s: torch.Tensor, h: float) -> torch.Tensor:
+    """One RK4 step on a stacked tensor (few, fused ops). The torch plants stack component-major,
+    ``[n, B]``: each component is then a contiguous ``[B]`` row (strided columns of ``[B, n]`` make
+    transcendental ops ~50x slower)."""
+    k1 = f(s)
+    k2 = f(torch.add(s, k1, alpha=0.5 * h))
+    k3 = f(torch.add(s, k2, alpha=0.5 * h))
+    k4 = f(torch.add(s, k3, alpha=h))
+    return torch.add(s, k1 + 2.0 * (k2 + k3) + k4, alpha=h / 6.0)
+
+
+def euler_tensor(f, s, h):
+    return torch.add(s, f(s), alpha=h)
+
+
+def params_matrix(params, keys: Sequence[str], dtype: torch.dtype) -> torch.Tensor:
+    """``[len(keys), B]``: the parameters a step needs, pulled out of the TensorDict once per step
+    (component-major, so each parameter is a contiguous row)."""
+    return torch.stack([params.get(k).to(dtype) for k in keys], dim=0)
+
+
+def run_rows(row_fn, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tensor) -> torch.Tensor:
+    """Apply ``row_fn(state_row, action_row, param_row) -> list`` per row on python floats.
+
+    ``state [B, n]``, ``action [B, 3]``, ``pmat [k, B]`` (as ``params_matrix`` gives it).
+
+    A row with a non-finite state or action, or whose maths fails (math domain / overflow), becomes NaN: the
+    env detects it with ``is_finite``; nothing raises.
+    """
+    n = state.shape[-1]
+    out = []
+    for s, a, p in zip(state.tolist(), action.tolist(), pmat.t().tolist()):
+        if not all(map(math.isfinite, s)) or not all(map(math.isfinite, a)):
+            out.append([math.nan] * n)
+            continue
+        try:
+            out.append(row_fn(s, a, p))
+        except (ValueError, OverflowError, ZeroDivisionError):
+            out.append([math.nan] * n)
+    return torch.tensor(out, dtype=state.dtype, device=state.device).reshape(state.shape)
+
+
+def use_math_path(state: torch.Tensor, compiled: bool) -> bool:
+    return (not compiled and state.shape[0] <= MATH_PATH_MAX_B and state.device.type == "cpu"
+            and not (torch.is_grad_enabled() and state.requires_grad))

@@ -1,0 +1,133 @@
+"""Structured configs: the schema of every config group, registered in Hydra's ConfigStore.
+
+Each YAML option in ``conf/<group>/`` extends its group's schema (``defaults: [schema_<x>, _self_]``)
+so that a misspelt key is an error at composition time, not a silent default. Experiments in
+``conf/experiment/`` are ``# @package _global_`` deltas.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+
+@dataclass
+class TrackConfig:
+    name: str = "montreal"  # one of glc_torchrl.tracks.TRACK_NAMES, or a label when `path` is set
+    path: Optional[str] = None  # a GeoJSON / TUMFTM CSV / OpenDRIVE file; overrides `name`
+    source: str = "auto"  # auto | tumftm | geojson (for named tracks)
+    ds_m: float = 1.0  # resampling step of the smoothed centre line
+    default_width_m: float = 12.0  # total width where the file has none (GeoJSON)
+
+
+@dataclass
+class VehicleConfig:
+    name: str = "tesla_model3"
+    # Field overrides of glc_torchrl.vehicles.VehicleParams (e.g. vehicle.overrides.mass_kg=1500);
+    # unknown field names are refused.
+    overrides: Dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class PlantConfig:
+    name: str = "dynamic"  # kinematic | dynamic | commonroad_mb
+    substeps: int = 0  # integrator substeps per control period; 0 = the plant's default
+    compile: bool = False  # torch.compile the batched step (opt-in; compile takes a while)
+
+
+@dataclass
+class PerturbConfig:
+    name: str = "none"  # a name of envs.perturbations.PERTURBATIONS
+
+
+@dataclass
+class PIDConfig:
+    kp: float = 0.5
+    ki: float = 0.1
+    kd: float = 0.0
+    integral_limit: float = 5.0
+    brake_gain: float = 1.0
+
+
+@dataclass
+class ControllerConfig:
+    name: str = MISSING
+    speed: PIDConfig = field(default_factory=PIDConfig)
+
+
+@dataclass
+class StanleyConfig(ControllerConfig):
+    name: str = "stanley"
+    gain_k: float = 1.0  # the paper's k
+    softening_m_s: float = 0.1  # eps in atan(k e / (v + eps))
+
+
+@dataclass
+class ReferenceConfig:
+    v_max_m_s: float = 10.0  # the paper's autopilot limit
+    a_lat_max_m_s2: float = 4.0
+    a_long_max_m_s2: float = 2.0
+    a_brake_max_m_s2: float = 3.0
+
+
+@dataclass
+class EnvConfig:
+    dt_s: float = 0.1  # the paper's t_s
+    horizon: int = 40  # reference waypoints observed (MPC horizon p)
+    off_track_margin_m: float = 1.0
+    laps: int = 1
+    initial_speed_m_s: Optional[float] = None  # None: start at the reference speed
+    start_s_m: float = 0.0
+
+
+@dataclass
+class RunConfig:
+    seed: int = 0
+    max_steps: Optional[int] = None  # None: three reference lap times
+    batch_size: int = 1  # envs in the batch (identical conditions unless a sweep says otherwise)
+    steps_per_batch: int = 1  # collector frames per env per iteration (1: online learners update every step)
+    num_threads: int = 1  # torch intra-op threads
+    progress: bool = True
+
+
+@dataclass
+class LoggerConfig:
+    results_json: bool = True
+    trace_csv: bool = True
+    mcap: bool = True
+
+
+@dataclass
+class Config:
+    controller: Any = MISSING
+    track: TrackConfig = MISSING
+    vehicle: VehicleConfig = MISSING
+    plant: PlantConfig = MISSING
+    perturb: PerturbConfig = MISSING
+    run: RunConfig = MISSING
+    logger: LoggerConfig = MISSING
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+
+#: controller name -> schema; later issues add theirs here.
+CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig}
+
+
+def register_configs() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+    cs.store(group="track", name="schema_track", node=TrackConfig)
+    cs.store(group="vehicle", name="schema_vehicle", node=VehicleConfig)
+    cs.store(group="plant", name="schema_plant", node=PlantConfig)
+    cs.store(group="perturb", name="schema_perturb", node=PerturbConfig)
+    cs.store(group="run", name="schema_run", node=RunConfig)
+    cs.store(group="logger", name="schema_logger", node=LoggerConfig)
+    for name, schema in CONTROLLER_SCHEMAS.items():
+        cs.store(group="controller", name=f"schema_{name}", node=schema)
+
+
+register_configs()

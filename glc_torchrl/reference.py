@@ -1,0 +1,168 @@
+"""Reference trajectory: speed profile, time parameterisation and the paper's Algorithm 1.
+
+The paper's reference is CARLA's autopilot driving the lane centre at up to 10 m/s, sampled every
+t_s = 0.1 s (position, heading, speed). Ours is built from the smoothed centre line:
+
+    v(s) = min(v_max, sqrt(a_lat_max / |kappa(s)|)),
+
+then limited by a forward pass (acceleration a_long_max) and a backward pass (deceleration
+a_brake_max), both run twice around the closed loop so the profile is periodic, and finally
+time-parameterised at t_s into waypoints ``(x, y, heading, v, kappa, s)``. The waypoint list covers
+one lap plus enough extra laps for any look-ahead window; ``s`` keeps increasing past the lap
+length (it is the unwrapped arc length), so a car that is near the finish line still sees the
+waypoints that lie after it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from glc_torchrl.tracks import Track
+
+#: Columns of a waypoint row (``ReferenceTrajectory.waypoints[..., i]``).
+REF_COLUMNS = ("x_m", "y_m", "heading_rad", "speed_m_s", "curvature_1_m", "s_m")
+REF_X, REF_Y, REF_HEADING, REF_SPEED, REF_CURVATURE, REF_S = range(6)
+
+#: The paper's straight / turn boundary (|kappa| below it is straight), 1/m.
+STRAIGHT_CURVATURE_1_M = 0.03
+
+
+@dataclass
+class SpeedProfileConfig:
+    v_max_m_s: float = 10.0
+    a_lat_max_m_s2: float = 4.0
+    a_long_max_m_s2: float = 2.0
+    a_brake_max_m_s2: float = 3.0
+    dt_s: float = 0.1
+
+
+def speed_profile(track: Track, cfg: SpeedProfileConfig) -> torch.Tensor:
+    """Periodic speed profile v(s) [N] (m/s) on the track's samples."""
+    kappa = track.curvature_1_m.abs().clamp_min(1e-9)
+    v = torch.clamp(torch.sqrt(cfg.a_lat_max_m_s2 / kappa), max=cfg.v_max_m_s).to(torch.float64)
+    v = v.clone()
+    n = v.shape[0]
+    ds = float(track.ds_m)
+    # Forward/backward passes are sequential recurrences; numpy-free python over ~5000 samples is
+    # fast enough (done once per run). Two sweeps around the loop make the result periodic.
+    vals = v.tolist()
+    for _ in range(2):
+        for i in range(1, 2 * n + 1):
+            a, b = (i - 1) % n, i % n
+            vals[b] = min(vals[b], math.sqrt(vals[a] ** 2 + 2.0 * cfg.a_long_max_m_s2 * ds))
+        for i in range(2 * n, 0, -1):
+            a, b = i % n, (i - 1) % n
+            vals[b] = min(vals[b], math.sqrt(vals[a] ** 2 + 2.0 * cfg.a_brake_max_m_s2 * ds))
+    return torch.tensor(vals, dtype=torch.float64)
+
+
+@dataclass
+class ReferenceTrajectory:
+    """Time-parameterised reference: ``waypoints`` [M, 6] with columns ``REF_COLUMNS``.
+
+    ``waypoints[:, REF_S]`` is strictly increasing and unwrapped (it goes past ``lap_length_m``).
+    ``lap_waypoints`` counts the waypoints of the first lap, so the reference lap time is
+    ``lap_waypoints * dt_s``.
+    """
+
+    waypoints: torch.Tensor
+    dt_s: float
+    lap_length_m: float
+    lap_waypoints: int
+    speed_at_s: torch.Tensor  # [N] speed profile on the track samples (m/s)
+    track_ds_m: float
+
+    @property
+    def reference_lap_time_s(self) -> float:
+        return self.lap_waypoints * self.dt_s
+
+    def speed(self, s_m: torch.Tensor) -> torch.Tensor:
+        """Reference speed at arc length s (periodic), linear interpolation (m/s)."""
+        n = self.speed_at_s.shape[0]
+        u = torch.remainder(s_m, self.lap_length_m) / self.track_ds_m
+        i0 = torch.floor(u).long().clamp(0, n - 1)
+        w = (u - i0.to(u.dtype)).clamp(0.0, 1.0)
+        v = self.speed_at_s.to(s_m.dtype)
+        return v[i0] * (1 - w) + v[(i0 + 1) % n] * w
+
+    def first_index_ahead(self, progress_s_m: torch.Tensor) -> torch.Tensor:
+        """Algorithm 1: index of the first waypoint whose arc length exceeds ``progress_s_m``.
+
+        ``progress_s_m`` is the unwrapped arc length travelled (it may exceed the lap length).
+        """
+        s_wp = self.__dict__.get("_s_col")
+        if s_wp is None or s_wp.dtype != progress_s_m.dtype:
+            s_wp = self.waypoints[:, REF_S].to(progress_s_m.dtype).contiguous()
+            self.__dict__["_s_col"] = s_wp
+        idx = torch.searchsorted(s_wp, progress_s_m.contiguous(), right=True)
+        return idx.clamp(max=s_wp.shape[0] - 1)
+
+    def desired_point(self, progress_s_m: torch.Tensor) -> torch.Tensor:
+        """Y_d of the paper's Algorithm 1: the first waypoint ahead, [..., 6]."""
+        return self.waypoints[self.first_index_ahead(progress_s_m)]
+
+    def window(self, progress_s_m: torch.Tensor, horizon: int) -> torch.Tensor:
+        """The next ``horizon`` waypoints from the first one ahead, [..., horizon, 6]."""
+        start = self.first_index_ahead(progress_s_m)
+        offsets = torch.arange(horizon, device=start.device)
+        idx = (start.unsqueeze(-1) + offsets).clamp(max=self.waypoints.shape[0] - 1)
+        return self.waypoints[idx]
+
+
+def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, extra_laps: float = 1.0) -> ReferenceTrajectory:
+    """Speed profile + time parameterisation at ``cfg.dt_s`` over one lap plus ``extra_laps``."""
+    cfg = cfg or SpeedProfileConfig()
+    v = speed_profile(track, cfg)
+    n = v.shape[0]
+    length = float(track.length_m)
+    ds = float(track.ds_m)
+    # Time at each sample by trapezoidal integration of ds / v.
+    v_next = torch.roll(v, -1)
+    dt_seg = 2.0 * ds / (v + v_next).clamp_min(1e-3)
+    laps = 1 + int(math.ceil(extra_laps))
+    dt_all = dt_seg.repeat(laps)
+    t_nodes = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(dt_all, 0)])
+    s_nodes = torch.arange(laps * n + 1, dtype=torch.float64) * ds
+    lap_time = float(t_nodes[n])
+    t_wp = torch.arange(0.0, float(t_nodes[-1]), cfg.dt_s, dtype=torch.float64)
+    s_wp = _interp(t_wp, t_nodes, s_nodes)
+    # Keep one lap plus extra_laps of waypoints.
+    s_wp = s_wp[s_wp <= length * (1.0 + extra_laps)]
+    pts = track.sample(s_wp)
+    heading = pts["heading_rad"]
+    wp = torch.stack(
+        [pts["x_m"], pts["y_m"], heading, _interp_periodic(s_wp, v, ds, length), pts["curvature_1_m"], s_wp],
+        dim=-1,
+    )
+    lap_waypoints = int(math.ceil(lap_time / cfg.dt_s))
+    return ReferenceTrajectory(
+        waypoints=wp.to(torch.float64),
+        dt_s=cfg.dt_s,
+        lap_length_m=length,
+        lap_waypoints=lap_waypoints,
+        speed_at_s=v,
+        track_ds_m=ds,
+    )
+
+
+def segment_is_turn(curvature_1_m: torch.Tensor, threshold_1_m: float = STRAIGHT_CURVATURE_1_M) -> torch.Tensor:
+    """The paper's segment label: True where |kappa| >= 0.03 1/m (turn), False on straights."""
+    return curvature_1_m.abs() >= threshold_1_m
+
+
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    idx = torch.searchsorted(xp, x, right=True).clamp(1, xp.shape[0] - 1)
+    x0, x1 = xp[idx - 1], xp[idx]
+    w = ((x - x0) / (x1 - x0).clamp_min(1e-12)).clamp(0.0, 1.0)
+    return fp[idx - 1] * (1 - w) + fp[idx] * w
+
+
+def _interp_periodic(s: torch.Tensor, values: torch.Tensor, ds: float, length: float) -> torch.Tensor:
+    n = values.shape[0]
+    u = torch.remainder(s, length) / ds
+    i0 = torch.floor(u).long().clamp(0, n - 1)
+    w = u - i0.to(u.dtype)
+    return values[i0] * (1 - w) + values[(i0 + 1) % n] * w

@@ -1,0 +1,274 @@
+"""One run: a controller drives a lap of a track; results.json, trace.csv and run.mcap are written.
+
+    python launch/run.py controller=stanley track=kyalami perturb=D1
+    python launch/run.py -m controller=stanley track=montreal,kyalami perturb=none,D1,D2
+
+Reads top to bottom: make_* calls, then the Collector loop, then the results. ``main`` returns the
+overall lateral RMSE (m) for sweepers.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+# `python launch/run.py` puts launch/ first on sys.path; the project root must be importable too.
+_ROOT = Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:
+    sys.path.insert(0, str(_ROOT))
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
+from envs.builders import (  # noqa: E402
+    make_env, make_perturbed_params, make_plant, make_policy, make_reference, make_track, make_vehicle,
+)
+from envs.track_env import TERMINATION_REASONS  # noqa: E402
+from glc_torchrl.controllers import TimedModule  # noqa: E402
+from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
+from glc_torchrl.reference import REF_HEADING, REF_X, REF_Y, segment_is_turn  # noqa: E402
+from glc_torchrl.results import check_writable_dir, write_results_json, write_trace_csv  # noqa: E402
+
+#: Errors that are the user's input, reported as one clear line (no traceback).
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileNotFoundError, OSError)
+
+
+def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
+    """Drive one episode (lap) per env and write the outputs into ``out_dir``; returns results."""
+    out = check_writable_dir(out_dir)  # refuse an unwritable path before any work
+    torch.manual_seed(cfg.run.seed)
+    torch.set_num_threads(max(1, int(cfg.run.num_threads)))
+
+    track = make_track(cfg.track)
+    reference = make_reference(track, cfg.reference, cfg.env.dt_s)
+    vehicle = make_vehicle(cfg.vehicle)
+    plant = make_plant(cfg.plant)
+    params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
+    env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
+    policy = TimedModule(make_policy(cfg.controller, env))
+
+    from torchrl.collectors import Collector
+
+    B = env.batch_size[0]
+    collector = Collector(
+        env, policy, frames_per_batch=B * cfg.run.steps_per_batch, total_frames=B * (env.max_steps + 1),
+        reset_at_each_iter=False, auto_register_policy_transforms=False,
+    )
+    mcap = _open_mcap(cfg, out, track) if cfg.logger.mcap else None
+    recorder = _Recorder(B)
+    interrupted = False
+    t_start = time.perf_counter()
+    try:
+        with _progress(cfg, reference.lap_waypoints) as bar:
+            for batch in collector:
+                n_new = recorder.add(batch, mcap)
+                bar.update(n_new)
+                if recorder.all_done:
+                    break
+    except KeyboardInterrupt:
+        interrupted = True  # keep what was driven so far: it is written below
+    finally:
+        collector.shutdown()
+        if mcap is not None:
+            mcap.close()
+    wall_s = time.perf_counter() - t_start
+
+    trace = recorder.trace(row=0)
+    results = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+    if B > 1:
+        results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(B)]
+    if cfg.logger.trace_csv:
+        write_trace_csv(out / "trace.csv", trace)
+    if cfg.logger.results_json:
+        write_results_json(out / "results.json", results)
+    return results
+
+
+class _Recorder:
+    """Keeps each env row's steps up to its first done; logs row 0 to MCAP as it comes."""
+
+    KEYS_ROOT = ("steer_cmd_rad", "throttle", "brake")
+    KEYS_NEXT = ("t_s", "frenet_s_m", "pose", "speed_m_s", "steer_applied_rad", "lateral_error_m",
+                 "heading_error_rad", "curvature_1_m", "desired", "terminated_reason", "done")
+
+    def __init__(self, batch: int):
+        self.batch = batch
+        self.chunks: list[dict[str, np.ndarray]] = []
+        self.length = np.full(batch, -1, dtype=np.int64)  # steps kept per row (-1: not done yet)
+        self.steps_seen = 0
+
+    @property
+    def all_done(self) -> bool:
+        return bool((self.length >= 0).all())
+
+    def add(self, batch, mcap) -> int:
+        td = batch.reshape(self.batch, -1) if batch.batch_dims == 1 else batch
+        chunk = {k: td.get(k).detach().cpu().numpy() for k in self.KEYS_ROOT}
+        nxt = td.get("next")
+        chunk.update({k: nxt.get(k).detach().cpu().numpy() for k in self.KEYS_NEXT})
+        T = chunk["t_s"].shape[1]
+        done = chunk["done"].reshape(self.batch, T)
+        for i in range(self.batch):
+            if self.length[i] < 0 and done[i].any():
+                self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
+        if mcap is not None:
+            limit = self.length[0] if self.length[0] >= 0 else self.steps_seen + T
+            for t in range(max(0, min(T, limit - self.steps_seen))):
+                _log_step(mcap, chunk, 0, t)
+        self.chunks.append(chunk)
+        self.steps_seen += T
+        return T
+
+    def trace(self, row: int) -> dict[str, np.ndarray]:
+        if not self.chunks:
+            return {k: np.zeros(0) for k in ("t", "lateral_error_m")} | {"_empty": True}
+        cat = {k: np.concatenate([c[k][row] for c in self.chunks], axis=0) for k in self.chunks[0]}
+        n = self.length[row] if self.length[row] >= 0 else self.steps_seen
+        cat = {k: v[:n] for k, v in cat.items()}
+        is_turn = segment_is_turn(torch.from_numpy(cat["curvature_1_m"])).numpy()
+        return {
+            "t": cat["t_s"], "s": cat["frenet_s_m"], "x": cat["pose"][:, 0], "y": cat["pose"][:, 1],
+            "heading": cat["pose"][:, 2], "v": cat["speed_m_s"], "steer_cmd": cat["steer_cmd_rad"],
+            "steer_applied": cat["steer_applied_rad"], "throttle": cat["throttle"], "brake": cat["brake"],
+            "lateral_error_m": cat["lateral_error_m"], "curvature": cat["curvature_1_m"],
+            "segment": np.where(is_turn, "turn", "straight"), "_is_turn": is_turn,
+            "_reason": int(cat["terminated_reason"][-1]) if n > 0 else 0,
+            "_done": bool(self.length[row] >= 0),
+        }
+
+
+def _log_step(mcap, chunk, row: int, t: int) -> None:
+    pose, desired = chunk["pose"][row, t], chunk["desired"][row, t]
+    mcap.log_step(
+        float(chunk["t_s"][row, t]),
+        ego_x_m=float(pose[0]), ego_y_m=float(pose[1]), ego_heading_rad=float(pose[2]),
+        ref_x_m=float(desired[REF_X]), ref_y_m=float(desired[REF_Y]), ref_heading_rad=float(desired[REF_HEADING]),
+        controls={"steer_cmd_rad": float(chunk["steer_cmd_rad"][row, t]),
+                  "steer_applied_rad": float(chunk["steer_applied_rad"][row, t]),
+                  "throttle": float(chunk["throttle"][row, t]), "brake": float(chunk["brake"][row, t])},
+        errors={"lateral_error_m": float(chunk["lateral_error_m"][row, t]),
+                "heading_error_rad": float(chunk["heading_error_rad"][row, t])},
+        extra={"speed_m_s": float(chunk["speed_m_s"][row, t]), "s_m": float(chunk["frenet_s_m"][row, t])},
+    )
+
+
+def _reason_name(trace: dict, interrupted: bool) -> str:
+    if interrupted and not trace["_done"]:
+        return "interrupted"
+    if not trace["_done"]:
+        return "max_steps"
+    return TERMINATION_REASONS[trace["_reason"]]
+
+
+def _row_summary(trace: dict, env) -> dict:
+    m = run_metrics(trace["lateral_error_m"], trace["_is_turn"], trace["steer_cmd"], env.dt_s)
+    reason = _reason_name(trace, False)
+    return {"steps": int(len(trace["t"])), "lap_completed": reason == "lap_completed",
+            "terminated_reason": reason, "metrics": m}
+
+
+def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, reference) -> dict:
+    m = run_metrics(trace["lateral_error_m"], trace["_is_turn"], trace["steer_cmd"], env.dt_s)
+    steps = int(len(trace["t"]))
+    reason = _reason_name(trace, interrupted)
+    lap_completed = reason == "lap_completed"
+    pol = percentiles_ms(policy.times_s)
+    metrics = {
+        "overall": m["overall"], "straight": m["straight"], "turn": m["turn"],
+        "max_steer_rate_rad_s": m["max_steer_rate_rad_s"],
+        "lap_time_s": float(trace["t"][-1]) if lap_completed and steps else None,
+        "off_track": reason == "off_track",
+        "mean_signed_lateral_error_m": m["mean_signed_lateral_error_m"],
+        "mean_signed_lateral_error_second_half_m": m["mean_signed_lateral_error_second_half_m"],
+        "reference_lap_time_s": reference.reference_lap_time_s,
+    }
+    return {
+        "track": cfg.track.name, "controller": cfg.controller.name, "perturb": cfg.perturb.name,
+        "vehicle": cfg.vehicle.name, "plant": cfg.plant.name, "seed": int(cfg.run.seed), "steps": steps,
+        "lap_completed": lap_completed, "terminated_reason": reason, "metrics": metrics,
+        "timing": {"policy_ms_p50": pol["p50"], "policy_ms_p99": pol["p99"], "wall_s": wall_s,
+                   "steps_per_s": steps / wall_s if wall_s > 0 else None},
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                     "torchrl": _version("torchrl"), "tensordict": _version("tensordict")},
+    }
+
+
+def _version(pkg: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(pkg)
+    except PackageNotFoundError:
+        return None
+
+
+def _open_mcap(cfg, out: Path, track):
+    from glc_torchrl.logging import McapRunLogger
+
+    meta = {k: str(v) for k, v in {"track": cfg.track.name, "controller": cfg.controller.name,
+                                    "perturb": cfg.perturb.name, "vehicle": cfg.vehicle.name,
+                                    "plant": cfg.plant.name, "seed": cfg.run.seed}.items()}
+    return McapRunLogger(out / "run.mcap", track_xy_m=track.xy_m.numpy(),
+                         track_width_left_m=track.width_left_m.numpy(),
+                         track_width_right_m=track.width_right_m.numpy(), metadata=meta)
+
+
+class _progress:
+    def __init__(self, cfg, total: int):
+        self.enabled = bool(cfg.run.progress)
+        self.total = total
+        self.desc = f"{cfg.controller.name} {cfg.track.name} {cfg.perturb.name}"
+
+    def __enter__(self):
+        if self.enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.desc, unit="step")
+        return self
+
+    def update(self, n: int) -> None:
+        if self.enabled:
+            self.bar.update(n)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.close()
+        return False
+
+
+def print_summary(res: dict) -> None:
+    m = res["metrics"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
+    print(
+        f"{res['controller']} on {res['track']} ({res['plant']}, {res['vehicle']}, perturb={res['perturb']}): "
+        f"{res['terminated_reason']} after {res['steps']} steps | MLE {fmt(m['overall']['mle_m'])} m, "
+        f"RMSE {fmt(m['overall']['rmse_m'])} m (straight {fmt(m['straight']['rmse_m'])}, "
+        f"turn {fmt(m['turn']['rmse_m'])}), max steer rate {fmt(m['max_steer_rate_rad_s'])} rad/s, "
+        f"lap time {fmt(m['lap_time_s'])} s, policy p50 {fmt(res['timing']['policy_ms_p50'])} ms"
+    )
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    out_dir = HydraConfig.get().runtime.output_dir
+    try:
+        res = run(cfg, out_dir)
+    except USER_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print_summary(res)
+    print(f"outputs: {out_dir}")
+    rmse = res["metrics"]["overall"]["rmse_m"]
+    return float("inf") if rmse is None else float(rmse)
+
+
+if __name__ == "__main__":
+    main()

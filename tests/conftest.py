@@ -1,0 +1,61 @@
+"""Shared fixtures: the shared track folder and small synthetic tracks (fast tests)."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_tracks_dir() -> Path:
+    env = os.environ.get("GLC_TRACKS_DIR")
+    return Path(env) if env else ROOT.parent / "shared" / "tracks"
+
+
+@pytest.fixture
+def tracks_dir(monkeypatch) -> Path:
+    d = shared_tracks_dir()
+    if not d.is_dir():
+        pytest.skip(f"no track folder at {d}")
+    monkeypatch.setenv("GLC_TRACKS_DIR", str(d))
+    return d
+
+
+def stadium_arrays(straight_m: float = 150.0, radius_m: float = 40.0, ds_m: float = 0.5):
+    """A counter-clockwise stadium: two straights joined by two half circles, sampled every ds."""
+    length = 2 * straight_m + 2 * math.pi * radius_m
+    n = int(round(length / ds_m))
+    s = np.arange(n) * (length / n)
+    xy = np.zeros((n, 2))
+    heading = np.zeros(n)
+    kappa = np.zeros(n)
+    a, b = straight_m, straight_m + math.pi * radius_m
+    c = 2 * straight_m + math.pi * radius_m
+    for i, si in enumerate(s):
+        if si < a:  # bottom straight, heading +x
+            xy[i] = (si, 0.0); heading[i] = 0.0
+        elif si < b:  # right half circle
+            phi = (si - a) / radius_m
+            xy[i] = (straight_m + radius_m * math.sin(phi), radius_m - radius_m * math.cos(phi))
+            heading[i] = phi; kappa[i] = 1.0 / radius_m
+        elif si < c:  # top straight, heading -x
+            xy[i] = (straight_m - (si - b), 2 * radius_m); heading[i] = math.pi
+        else:
+            phi = (si - c) / radius_m
+            xy[i] = (-radius_m * math.sin(phi), radius_m + radius_m * math.cos(phi))
+            heading[i] = math.pi + phi; kappa[i] = 1.0 / radius_m
+    return xy, heading, kappa, length
+
+
+@pytest.fixture(scope="session")
+def stadium_track():
+    from glc_torchrl.tracks import Track
+
+    xy, heading, kappa, length = stadium_arrays()
+    w = np.full(len(heading), 6.0)
+    return Track.from_arrays("stadium", xy, heading, kappa, w, w, length_m=length, source="test:stadium")

@@ -1,0 +1,51 @@
+import torch
+from tensordict import TensorDict
+
+from glc_torchrl.controllers import compose, make_pid, make_stanley
+
+
+def _td(**kw):
+    return TensorDict({k: torch.as_tensor(v, dtype=torch.float64) if k != "step_count" else torch.as_tensor(v)
+                       for k, v in kw.items()}, batch_size=[len(next(iter(kw.values())))])
+
+
+def test_stanley_signs_and_limits():
+    pol = make_stanley(gain_k=1.0)
+    td = _td(front_lateral_error_m=[1.0, -1.0, 0.0, 0.0, 100.0],
+             front_heading_error_rad=[0.0, 0.0, 0.2, -0.2, 0.0], speed_m_s=[10.0, 10.0, 10.0, 10.0, 0.0])
+    out = pol(td)["steer_cmd_rad"]
+    assert out[0] < 0 and out[1] > 0  # left of the path -> steer right, and vice versa
+    assert torch.isclose(out[0], -torch.atan(torch.tensor(1.0 / 10.1, dtype=torch.float64)))
+    assert torch.isclose(out[2], torch.tensor(-0.2, dtype=torch.float64))  # pointing left -> steer right
+    assert out[4] == -1.0  # clipped to the steer limit
+
+
+def test_pid_throttle_brake_and_antiwindup():
+    pid = make_pid(kp=0.5, ki=0.5, dt_s=0.1, integral_limit=2.0)
+    td = _td(ref_speed_m_s=[10.0, 5.0], speed_m_s=[5.0, 10.0], step_count=[0, 0])
+    out = pid(td)
+    assert out["throttle"][0] > 0 and out["brake"][0] == 0
+    assert out["brake"][1] > 0 and out["throttle"][1] == 0
+    # Long saturation: the integral stops growing (no wind-up) and stays bounded.
+    for k in range(1, 200):
+        td.set("step_count", torch.tensor([k, k]))
+        pid(td)
+    integ = pid.module._integral
+    assert integ.abs().max() <= 2.0
+    # At the set point after saturation the command unwinds within a few steps.
+    td.set("speed_m_s", torch.tensor([10.0, 5.0], dtype=torch.float64))
+    out = pid(td)
+    assert out["throttle"][0] <= 1.0
+    # step_count == 0 resets the row's integral.
+    td.set("step_count", torch.tensor([0, 5]))
+    pid(td)
+    assert pid.module._integral[0] == 0.0
+
+
+def test_compose_keys():
+    pol = compose(make_stanley(), make_pid())
+    assert set(pol.out_keys) >= {"steer_cmd_rad", "throttle", "brake"}
+    td = _td(front_lateral_error_m=[0.1], front_heading_error_rad=[0.0], speed_m_s=[8.0], ref_speed_m_s=[9.0],
+             step_count=[0])
+    out = pol(td)
+    assert out["steer_cmd_rad"].shape == (1,) and out["throttle"].shape == (1,)

@@ -1,0 +1,125 @@
+import math
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from envs.builders import make_perturbed_params
+from envs.perturbations import PERTURBATIONS, PerturbationError, apply_perturbations, get_perturbation
+from envs.plants import make_plant
+from envs.track_env import LAP_COMPLETED, NON_FINITE, OFF_TRACK, TrackEnv
+from glc_torchrl.controllers import compose, make_pid, make_stanley
+from glc_torchrl.reference import build_reference
+from glc_torchrl.vehicles import get_vehicle, make_params
+
+
+def _env(track, plant="kinematic", batch=1, perturb="none", **kw):
+    ref = build_reference(track)
+    params = make_perturbed_params(get_vehicle("tesla_model3"), perturb, batch)
+    return TrackEnv(track, ref, make_plant(plant), params, seed=0, **kw)
+
+
+@pytest.mark.parametrize("plant,batch", [("kinematic", 1), ("dynamic", 3)])
+def test_check_env_specs(stadium_track, plant, batch):
+    check_env_specs(_env(stadium_track, plant, batch), seed=0)
+
+
+def _drive(env, steps, policy=None):
+    policy = policy or compose(make_stanley(), make_pid())
+    return env.rollout(steps, policy, break_when_any_done=False)
+
+
+def test_stanley_completes_stadium_lap_and_observations(stadium_track):
+    env = _env(stadium_track, "kinematic", 2, start_s_m=20.0)  # on the straight: wheels off the turn
+    td = env.reset()
+    # Pose, wheels and Frenet agree at the start: on the centre line, wheels at the corners.
+    assert torch.allclose(td["lateral_error_m"], torch.zeros(2, dtype=torch.float64), atol=1e-6)
+    wheels = td["wheels_xy_m"][0]
+    half_l = 0.5 * get_vehicle("tesla_model3").wheelbase_m
+    assert torch.allclose(wheels[:, 0] - td["pose"][0, 0], torch.tensor([half_l, half_l, -half_l, -half_l],
+                                                                         dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(td["wheels_sd_m"][0, :, 1].abs(),
+                          torch.full((4,), 0.5 * get_vehicle("tesla_model3").track_front_m, dtype=torch.float64),
+                          atol=1e-2)
+    ro = _drive(env, 2000)
+    reasons = ro["next", "terminated_reason"]
+    assert (reasons == LAP_COMPLETED).any(dim=-1).all()
+    first = int(torch.nonzero(reasons[0] == LAP_COMPLETED)[0])
+    err = ro["next", "lateral_error_m"][0, :first]
+    assert err.abs().max() < 0.5
+
+
+def test_partial_reset_only_touches_masked_rows(stadium_track):
+    env = _env(stadium_track, "kinematic", 3)
+    td = env.reset()
+    for _ in range(20):
+        td = step_mdp(env.rand_step(td))
+    before = td.clone()
+    td.set("_reset", torch.tensor([[True], [False], [False]]))
+    out = env.reset(td)
+    assert out["step_count"].tolist() == [0, 20, 20]
+    assert torch.equal(out["plant_state"][1:], before["plant_state"][1:])
+    assert not torch.equal(out["plant_state"][0], before["plant_state"][0])
+
+
+def test_same_seed_same_rollout(stadium_track):
+    a = _drive(_env(stadium_track, "dynamic", 2, perturb="pose_noise"), 50)
+    b = _drive(_env(stadium_track, "dynamic", 2, perturb="pose_noise"), 50)
+    assert torch.equal(a["next", "pose"], b["next", "pose"])
+    assert torch.equal(a["steer_cmd_rad"], b["steer_cmd_rad"])
+
+
+def test_non_finite_state_terminates_with_reason(stadium_track):
+    env = _env(stadium_track, "dynamic", 2)
+    td = env.reset()
+    td["params", "mass_kg"][1] = float("nan")
+    ro = env.rollout(5, compose(make_stanley(), make_pid()), tensordict=td, auto_reset=False,
+                     break_when_any_done=False)
+    reasons = ro["next", "terminated_reason"]
+    assert reasons[1, 0] == NON_FINITE and bool(ro["next", "terminated"][1, 0])
+    assert torch.isfinite(ro["next", "plant_state"][1]).all()  # last finite state kept
+    assert reasons[0, 0] != NON_FINITE
+
+
+def test_off_track_terminates(stadium_track):
+    env = _env(stadium_track, "kinematic", 1)
+    td = env.reset()
+    reason = None
+    for _ in range(200):
+        td.update({"steer_cmd_rad": torch.tensor([0.15], dtype=torch.float64),
+                   "throttle": torch.tensor([0.3], dtype=torch.float64),
+                   "brake": torch.tensor([0.0], dtype=torch.float64)})
+        nxt = env.step(td)["next"]
+        if nxt["done"].any():
+            reason = int(nxt["terminated_reason"][0])
+            break
+        td = nxt
+    assert reason == OFF_TRACK
+
+
+def test_perturbation_registry_and_mixed_batch():
+    assert {"none", "D1", "D1neg", "D2"} <= set(PERTURBATIONS)
+    assert get_perturbation("D1").channel == "action"
+    assert get_perturbation("D2").channel == "dynamics"
+    assert get_perturbation("pose_noise").channel == "observation"
+    with pytest.raises(PerturbationError, match="unknown perturbation 'D3'.*D1"):
+        get_perturbation("D3")
+    params = make_perturbed_params(get_vehicle("tesla_model3"), "none", 3)
+    mu0 = float(params["mu"][0])
+    apply_perturbations(params, ["none", "D1", "D2"])
+    assert params["steer_offset_rad"].tolist() == pytest.approx([0.0, math.radians(2.5), 0.0])
+    assert params["mu"].tolist() == pytest.approx([mu0, mu0, 0.5 * mu0])
+
+
+def test_d1_offset_reaches_the_plant(stadium_track):
+    env = _env(stadium_track, "kinematic", 2)
+    td = env.reset()
+    td["params", "steer_offset_rad"][1] = math.radians(2.5)
+    td.update({"steer_cmd_rad": torch.zeros(2, dtype=torch.float64),
+               "throttle": torch.zeros(2, dtype=torch.float64), "brake": torch.zeros(2, dtype=torch.float64)})
+    for _ in range(10):
+        td = env.step(td)["next"].update({"steer_cmd_rad": torch.zeros(2, dtype=torch.float64),
+                                           "throttle": torch.zeros(2, dtype=torch.float64),
+                                           "brake": torch.zeros(2, dtype=torch.float64)})
+    assert abs(float(td["steer_applied_rad"][0])) < 1e-9
+    assert float(td["steer_applied_rad"][1]) == pytest.approx(math.radians(2.5), abs=1e-3)

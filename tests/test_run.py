@@ -1,0 +1,113 @@
+"""End to end: launch/run.py as a function and as the user's command line."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+
+import glc_torchrl.config  # noqa: F401
+from glc_torchrl.results import TRACE_COLUMNS
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULT_KEYS = {"track", "controller", "perturb", "vehicle", "plant", "seed", "steps", "lap_completed",
+               "terminated_reason", "metrics", "timing"}
+
+
+def _cfg(overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base=None):
+        return compose(config_name="config", overrides=overrides)
+
+
+def test_run_writes_results_trace_and_mcap(tmp_path, tracks_dir):
+    from mcap.reader import make_reader
+
+    from launch.run import run
+
+    cfg = _cfg(["track=kyalami", "perturb=D1", "run.max_steps=120", "run.progress=false"])
+    res = run(cfg, tmp_path)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert RESULT_KEYS <= set(on_disk)
+    assert on_disk["steps"] == 120 and on_disk["terminated_reason"] == "max_steps"
+    m = on_disk["metrics"]
+    for seg in ("overall", "straight", "turn"):
+        assert {"mle_m", "rmse_m"} <= set(m[seg])
+    assert {"max_steer_rate_rad_s", "lap_time_s"} <= set(m)
+    assert {"policy_ms_p50", "policy_ms_p99"} <= set(on_disk["timing"])
+    assert res["metrics"]["overall"]["rmse_m"] == pytest.approx(m["overall"]["rmse_m"])
+
+    trace = pd.read_csv(tmp_path / "trace.csv")
+    assert tuple(trace.columns) == TRACE_COLUMNS and len(trace) == 120
+    assert set(trace["segment"]) <= {"straight", "turn"}
+    assert trace["lateral_error_m"].abs().max() == pytest.approx(m["overall"]["mle_m"], rel=1e-4)
+
+    with open(tmp_path / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {ch.topic: ch.id for ch in summary.channels.values()}
+        assert {"/track", "/ego/pose", "/reference/pose", "/controls", "/errors"} <= set(topics)
+        counts = summary.statistics.channel_message_counts
+        assert counts[topics["/ego/pose"]] == 120
+
+
+def test_same_seed_same_results(tmp_path, tracks_dir):
+    from launch.run import run
+
+    cfg = _cfg(["track=montreal", "run.max_steps=60", "run.progress=false", "logger=results_only"])
+    a = run(cfg, tmp_path / "a")["metrics"]
+    b = run(cfg, tmp_path / "b")["metrics"]
+    assert a["overall"] == b["overall"] and a["max_steer_rate_rad_s"] == b["max_steer_rate_rad_s"]
+
+
+def _cli(args, tmp_path, tracks_dir):
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    return subprocess.run([sys.executable, str(ROOT / "launch" / "run.py"), *args], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_as_the_user_types_it(tmp_path, tracks_dir):
+    p = _cli(["controller=stanley", "track=kyalami", "perturb=D2", "run=quick", "run.max_steps=30",
+              f"hydra.run.dir={tmp_path / 'out'}"], tmp_path, tracks_dir)
+    assert p.returncode == 0, p.stderr
+    assert "stanley on kyalami" in p.stdout
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["perturb"] == "D2"
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["track=monza"], "Could not find 'track/monza'"),
+    (["track.name=monza"], "unknown track 'monza'"),
+    (["vehicle.name=batmobile"], "batmobile"),
+    (["plant.name=carla"], "carla"),
+    (["perturb.name=D9"], "D9"),
+    (["controller=pid_only"], "Could not find 'controller/pid_only'"),
+    (["track=file", "track.path=/nonexistent/circuit.geojson"], "/nonexistent/circuit.geojson"),
+])
+def test_cli_bad_names_are_clear(tmp_path, tracks_dir, args, needle):
+    p = _cli([*args, "run=quick", f"hydra.run.dir={tmp_path / 'out'}"], tmp_path, tracks_dir)
+    assert p.returncode != 0
+    assert needle in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_unwritable_output_refused_before_run(tmp_path, tracks_dir):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    p = _cli(["run=quick", f"hydra.run.dir={blocker / 'out'}"], tmp_path, tracks_dir)
+    assert p.returncode != 0
+    assert str(blocker / "out") in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_multirun(tmp_path, tracks_dir, launcher):
+    sweep = tmp_path / "sweep"
+    p = _cli(["-m", "track=kyalami", "perturb=none,D1", "run=quick", "run.max_steps=20", "logger=results_only",
+              f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}"], tmp_path, tracks_dir)
+    assert p.returncode == 0, p.stderr
+    results = sorted(sweep.glob("*/results.json"))
+    assert len(results) == 2
+    assert {json.loads(r.read_text())["perturb"] for r in results} == {"none", "D1"}
