@@ -8,8 +8,6 @@ See ARCHITECTURE.md for the key contract and the data flow of one step.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -17,7 +15,7 @@ from torchrl.envs import EnvBase
 
 from envs.plants.base import Plant
 from glc_torchrl.reference import REF_COLUMNS, ReferenceTrajectory
-from glc_torchrl.tracks import Track, project, wrap_angle
+from glc_torchrl.tracks import Track, project, project_near, wrap_angle
 
 #: ``td["terminated_reason"]`` codes.
 TERMINATION_REASONS = ("running", "lap_completed", "off_track", "non_finite", "max_steps")
@@ -204,7 +202,8 @@ class TrackEnv(EnvBase):
 
         lap_done = obs.get("progress_s_m") >= self.laps * self.lap_length_m
         d = obs.get("lateral_error_m")
-        half_width = torch.where(d >= 0, self._width_left(obs), self._width_right(obs))
+        width_left, width_right = self._last_widths
+        half_width = torch.where(d >= 0, width_left, width_right)
         off_track = d.abs() > half_width + self.off_track_margin_m
         non_finite = ~finite
         terminated = lap_done | off_track | non_finite
@@ -228,21 +227,6 @@ class TrackEnv(EnvBase):
             "done": (terminated | truncated).unsqueeze(-1),
         }
 
-    def _width_left(self, obs: TensorDictBase) -> torch.Tensor:
-        return self._widths_at(obs)[0]
-
-    def _width_right(self, obs: TensorDictBase) -> torch.Tensor:
-        return self._widths_at(obs)[1]
-
-    def _widths_at(self, obs: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        cached = getattr(self, "_widths_cache", None)
-        if cached is not None and cached[0] is obs:
-            return cached[1]
-        pts = self.track.sample(obs.get("frenet_s_m"))
-        widths = (pts["width_left_m"], pts["width_right_m"])
-        self._widths_cache = (obs, widths)
-        return widths
-
     def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s) -> TensorDictBase:
         """Everything a controller sees, computed from the plant state (one Frenet call)."""
         B = self.batch_size[0]
@@ -258,10 +242,16 @@ class TrackEnv(EnvBase):
         px = x.unsqueeze(-1) + lon * c.unsqueeze(-1) - lat * s_.unsqueeze(-1)
         py = y.unsqueeze(-1) + lon * s_.unsqueeze(-1) + lat * c.unsqueeze(-1)
         pts = torch.stack([px, py], dim=-1)  # [B, 6, 2]
-        guess = (prev_s.unsqueeze(-1) + lon).remainder(self.lap_length_m)
-        # Per step the car moves a few metres: a 15 m search window around the last s suffices.
-        s_all, d_all, ref_heading = project(self.track, pts, guess, window_m=15.0)
-        s_cw, d_cw = s_all[:, 0], d_all[:, 0]
+        # CW is searched in a window around its last s (a car moves a few metres per step); the
+        # other five points are rigid offsets of CW, so their foot points lie next to
+        # s_cw + (offset . path tangent) and only need the exact local projection.
+        s_cw, d_cw, h_cw = project(self.track, pts[:, 0], prev_s, window_m=15.0)
+        along = (pts[:, 1:, 0] - x.unsqueeze(-1)) * torch.cos(h_cw).unsqueeze(-1) \
+            + (pts[:, 1:, 1] - y.unsqueeze(-1)) * torch.sin(h_cw).unsqueeze(-1)
+        s_o, d_o, h_o = project_near(self.track, pts[:, 1:], s_cw.unsqueeze(-1) + along)
+        s_all = torch.cat([s_cw.unsqueeze(-1), s_o], dim=-1)
+        d_all = torch.cat([d_cw.unsqueeze(-1), d_o], dim=-1)
+        ref_heading = torch.cat([h_cw.unsqueeze(-1), h_o], dim=-1)
 
         # Unwrapped progress: the change of s is taken modulo the lap (|ds| << L per step).
         half_lap = 0.5 * self.lap_length_m
@@ -282,7 +272,8 @@ class TrackEnv(EnvBase):
             [steer_applied, steer_applied, torch.zeros_like(psi), torch.zeros_like(psi)], dim=-1)
         ds_w = torch.remainder(s_all[:, 2:] - s_cw.unsqueeze(-1) + half_lap, self.lap_length_m) - half_lap
         wheels_sd = torch.stack([ds_w, d_all[:, 2:] - d_cw.unsqueeze(-1)], dim=-1)
-        kappa = self.track.sample(s_cw)["curvature_1_m"]
+        at_s = self.track.sample(s_cw)
+        self._last_widths = (at_s["width_left_m"], at_s["width_right_m"])  # for the off-track test
 
         return TensorDict(
             {
@@ -299,7 +290,7 @@ class TrackEnv(EnvBase):
                 "heading_error_rad": wrap_angle(psi - ref_heading[:, 0]),
                 "front_lateral_error_m": d_all[:, 1],
                 "front_heading_error_rad": wrap_angle(psi - ref_heading[:, 1]),
-                "curvature_1_m": kappa,
+                "curvature_1_m": at_s["curvature_1_m"],
                 "ref_speed_m_s": self.reference.speed(s_cw),
                 "ref_window": self.reference.window(progress, self.horizon),
                 "desired": self.reference.desired_point(progress),

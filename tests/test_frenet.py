@@ -177,3 +177,19 @@ def test_speed_local_projection():
     per_call_ms = (time.perf_counter() - t0) / reps * 1e3
     print(f"project B=4096 with s_guess: {per_call_ms:.2f} ms per call")
     assert per_call_ms < 50.0
+
+
+def test_project_near_equals_windowed_projection(stadium_track):
+    from glc_torchrl.tracks import project_near
+
+    g = torch.Generator().manual_seed(0)
+    s_true = torch.rand(500, generator=g, dtype=torch.float64) * stadium_track.length_m
+    ref = stadium_track.sample(s_true)
+    d_true = (torch.rand(500, generator=g, dtype=torch.float64) - 0.5) * 4.0
+    xy = torch.stack([ref["x_m"] - d_true * torch.sin(ref["heading_rad"]),
+                      ref["y_m"] + d_true * torch.cos(ref["heading_rad"])], dim=-1)
+    guess = s_true + (torch.rand(500, generator=g, dtype=torch.float64) - 0.5) * 1.0  # within 0.5 m
+    s_a, d_a, h_a = project(stadium_track, xy, guess, window_m=15.0)
+    s_b, d_b, h_b = project_near(stadium_track, xy, guess)
+    assert torch.allclose(s_a, s_b, atol=1e-9) and torch.allclose(d_a, d_b, atol=1e-9)
+    assert torch.allclose(h_a, h_b, atol=1e-9)

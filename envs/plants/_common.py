@@ -4,7 +4,7 @@ Each torch plant writes its per-step maths once, generic over an ``ops`` namespa
 either on ``[B]`` tensors (``TORCH``; batched, optionally ``torch.compile``d) or, for a handful of
 cars, on python floats row by row (``MATH``): at B = 1 eager torch costs ~3-5 us per op and a
 4-substep RK4 step needs ~1000 ops, while the same maths on floats is ~10x cheaper. Both paths
-evaluate the same expressions (tests hold them equal to 1e-12).
+evaluate the same expressions (tests hold them equal to 1e-10).
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ MATH = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan,
                        minimum=lambda a, b: b if b < a else a,
                        lag_gain=lambda h, tau: 1.0 - math.exp(-h / tau) if tau > 0.0 else 1.0)
 
-#: Up to this many rows, eager (non-compiled) plants step row by row on python floats.
+#: Up to this many rows (CPU, no autograd), the torch plants step row by row on python floats.
 MATH_PATH_MAX_B = 16
 
 
@@ -100,13 +100,13 @@ def run_rows(row_fn, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tens
 
     ``state [B, n]``, ``action [B, 3]``, ``pmat [k, B]`` (as ``params_matrix`` gives it).
 
-    A row with a non-finite state or action, or whose maths fails (math domain / overflow), becomes NaN: the
+    A row with a non-finite state or a NaN action, or whose maths fails (math domain / overflow), becomes NaN: the
     env detects it with ``is_finite``; nothing raises.
     """
     n = state.shape[-1]
     out = []
     for s, a, p in zip(state.tolist(), action.tolist(), pmat.t().tolist()):
-        if not all(map(math.isfinite, s)) or not all(map(math.isfinite, a)):
+        if not all(map(math.isfinite, s)) or any(map(math.isnan, a)):  # +-inf commands just saturate
             out.append([math.nan] * n)
             continue
         try:
@@ -116,6 +116,8 @@ def run_rows(row_fn, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tens
     return torch.tensor(out, dtype=state.dtype, device=state.device).reshape(state.shape)
 
 
-def use_math_path(state: torch.Tensor, compiled: bool) -> bool:
-    return (not compiled and state.shape[0] <= MATH_PATH_MAX_B and state.device.type == "cpu"
+def use_math_path(state: torch.Tensor, compiled: bool = False) -> bool:
+    """Small CPU batches without autograd take the python-float path, compiled or not: at B = 1 it
+    measured 0.10 ms per dynamic step against 0.15 ms for the compiled kernel and ~2 ms eager torch."""
+    return (state.shape[0] <= MATH_PATH_MAX_B and state.device.type == "cpu"
             and not (torch.is_grad_enabled() and state.requires_grad))

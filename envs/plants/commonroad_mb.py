@@ -13,7 +13,12 @@ plant behaves like the torch plants' actuator and drivetrain:
 - acceleration = min(a(T), max_drive_force_n / m) - 0.5 rho Cd A vx^2 / m - c_rr g - brake
   max_brake_decel, with the paper's throttle map a(T) = 6.5 T^2 + 0.6 T + 0.08. The negative part
   fades linearly to 0 below vx = 0.3 m/s (the model has no static friction: braking at rest would
-  otherwise reverse the car), and vx >= 0 after each step.
+  otherwise reverse the car), and vx >= 0 after each step. Standstill hold: a step that starts below
+  0.3 m/s with a non-positive net acceleration sets the car at rest (vx, vy, yaw rate, wheel speeds
+  0; pose kept) and only moves the steering: near rest the MB model creeps and chatters at its
+  kinematic switch, which makes LSODA crawl. Wheel lock: where a wheel's spin derivative is negative
+  it is scaled by clip(omega / 0.5 rad/s, 0, 1) (CommonRoad's hard clamp at omega = 0 chatters under
+  hard braking); a row that still needs more than 50k rhs evaluations in a step becomes NaN.
 
 Parameters. Each row's ``VehicleParams``-like values are mapped onto the CommonRoad set
 ``parameters_vehicle{commonroad_id}`` (bmw_320i = 2 for the paper's cars): lf/lr (a, b), I_z,
@@ -44,6 +49,9 @@ __all__ = ["CommonRoadMBPlant", "mb_parameters"]
 G_M_S2 = 9.81
 RHO_AIR_KG_M3 = 1.225
 V_FADE_M_S = 0.3
+OMEGA_LOCK_RAD_S = 0.5  # wheel speed below which a braking wheel torque fades (smooth lock)
+MAX_RHS_EVALS = 50_000  # per row and step: beyond, the row becomes NaN (the env ends it) instead of hanging
+V_STOP_M_S = 0.3  # below this speed a non-positive net acceleration holds the car at rest
 TAU_MIN_S = 0.02
 
 _KEYS = ("mass_kg", "yaw_inertia_kg_m2", "lf_m", "lr_m", "h_cg_m", "track_front_m", "track_rear_m",
@@ -145,8 +153,8 @@ class CommonRoadMBPlant(Plant):
         from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
 
         out = []
-        for (row, p), s, a in zip(self._rows(params), state.tolist(), action.tolist()):
-            if not (all(map(math.isfinite, s)) and all(map(math.isfinite, a))):
+        for (row, p), s, a in zip(self._rows(params), state.tolist(), action.expand(state.shape[0], 3).tolist()):
+            if not all(map(math.isfinite, s)) or any(map(math.isnan, a)):  # +-inf commands just saturate
                 out.append([math.nan] * self.state_dim)
                 continue
             smax = row["steer_max_rad"]
@@ -160,12 +168,35 @@ class CommonRoadMBPlant(Plant):
             gain = 1.0 / max(row["steer_time_constant_s"], TAU_MIN_S)
             rate = row["steer_rate_max_rad_s"]
 
-            def rhs(t, x, p=p, cmd=cmd, a_drive=a_drive, a_const_neg=a_const_neg, c_drag=c_drag, gain=gain, rate=rate):
+            if s[3] < V_STOP_M_S and a_drive - a_const_neg - c_drag * s[3] * s[3] <= 0.0:
+                # standstill hold (static friction): the model would creep or chatter at its
+                # kinematic switch; the car stops, only the steering moves.
+                x = list(s)
+                for i in (3, 5, 10, 15, 20, 23, 24, 25, 26):
+                    x[i] = 0.0
+                h = float(dt_s) / 10
+                for _ in range(10):
+                    x[2] += h * min(max((cmd - x[2]) * gain, -rate), rate)
+                out.append(x)
+                continue
+
+            counter = [0]
+
+            def rhs(t, x, p=p, cmd=cmd, a_drive=a_drive, a_const_neg=a_const_neg, c_drag=c_drag, gain=gain, rate=rate, counter=counter):
                 vx = x[3]
                 u0 = min(max((cmd - x[2]) * gain, -rate), rate)
                 neg = a_const_neg + c_drag * vx * abs(vx)
                 fade = min(max(vx / V_FADE_M_S, 0.0), 1.0)  # no braking below rest
-                return vehicle_dynamics_mb(list(x), [u0, a_drive - neg * fade], p)
+                f = vehicle_dynamics_mb(list(x), [u0, a_drive - neg * fade], p)
+                # wheel lock: a decelerating wheel torque fades as the wheel speed nears 0 (smooth,
+                # where CommonRoad's hard "no negative spin" switch makes the solver chatter)
+                for i in (23, 24, 25, 26):
+                    if f[i] < 0.0:
+                        f[i] *= min(max(x[i] / OMEGA_LOCK_RAD_S, 0.0), 1.0)
+                counter[0] += 1
+                if counter[0] > MAX_RHS_EVALS:
+                    raise FloatingPointError("commonroad_mb: too many rhs evaluations in one step")
+                return f
 
             try:
                 sol = solve_ivp(rhs, (0.0, float(dt_s)), np.asarray(s), method="LSODA", rtol=self.rtol, atol=self.atol)

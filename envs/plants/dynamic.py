@@ -30,9 +30,12 @@ Model (per row, parameters from the TensorDict):
   the worst speed ~2.7 m/s), vx clamped at 0 after each substep (no reversing).
 
 Performance: the per-step constants (forces, loads, tire peaks) are computed once per step; the
-substep loop is ~60 elementwise ops per RK4 stage. Up to ``MATH_PATH_MAX_B`` rows run on python
-floats (same maths, ``_common.MATH``). ``compile=True`` (or GLC_COMPILE=1) wraps the batched step
-in ``torch.compile`` (one fused kernel; first call compiles for tens of seconds per batch size).
+substep loop is ~60 elementwise ops per RK4 stage, on component-major ``[n, B]`` tensors (contiguous
+rows). Up to ``MATH_PATH_MAX_B`` (16) rows run on python floats (same maths, ``_common.MATH``).
+``compile=True`` (or GLC_COMPILE=1) wraps the batched step in ``torch.compile`` (one fused kernel;
+the first call per batch size compiles for ~35-70 s on 2 cores). Measured on the 2-core CPU
+(benchmarks/bench_plants.py, ms per 0.1 s step): B=1 0.10 (python floats); B=64 2.1 eager / 0.64
+compiled; B=4096 7.2 eager (~570k env-steps/s) / 2.8 compiled (~1.5M env-steps/s).
 """
 from __future__ import annotations
 
@@ -105,13 +108,14 @@ def _derivative(ops, x, y, psi, vx, vy, r, steer, cs, sn, tn, k):
     vx_dot = (f_long - w * fyf * sn) * m_inv + w * r * vy
     vy_dyn = (f_front_y + fyr) * m_inv - r * vx
     r_dyn = (lf * f_front_y - lr * fyr) * k["iz_inv"]
-    v_tan = vx * tn
+    vxp = ops.clamp_min(vx, 0.0)  # RK4 stages may see vx < 0 while braking to rest: no backwards motion
+    v_tan = vxp * tn
     vy_ks = (v_tan * k["lr_wb"] - vy) * (1.0 / TAU_KINEMATIC_S)
     r_ks = (v_tan * k["wb_inv"] - r) * (1.0 / TAU_KINEMATIC_S)
     vy_dot = vy_ks + w * (vy_dyn - vy_ks)
     r_dot = r_ks + w * (r_dyn - r_ks)
     c, s = ops.cos(psi), ops.sin(psi)
-    return (vx * c - vy * s, vx * s + vy * c, r, vx_dot, vy_dot, r_dot)
+    return (vxp * c - vy * s, vxp * s + vy * c, r, vx_dot, vy_dot, r_dot)
 
 
 class DynamicPlant(Plant):
@@ -149,7 +153,7 @@ class DynamicPlant(Plant):
     def step(self, state, action, params, dt_s):
         n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
         pmat = C.params_matrix(params, _KEYS, state.dtype)
-        action = action.to(state.dtype)
+        action = action.to(state.dtype).expand(state.shape[0], 3)
         if C.use_math_path(state, self.compiled):
             return C.run_rows(lambda s, a, p: _step_row(s, a, p, float(dt_s), n), state, action, pmat)
         # component-major inside: rows are contiguous (see _common.rk4_tensor)

@@ -10,12 +10,11 @@ command (exact first-order lag ``steer_time_constant_s``, then the rate limit
 ``steer_rate_max_rad_s``), (2) Eq. (1) is integrated with that angle held (zero-order hold) by RK4
 (default) or explicit Euler (``integrator="euler"``; with one substep, no lag and no rate limit
 this is exactly the paper's discretisation X_{k+1} = X_k + f(X_k, delta_k) t_s), (3) speed is
-clamped at 0 (brake stops the car, it never reverses). Default substep: at most 0.05 s.
+clamped at 0 (brake stops the car, it never reverses; RK4 stages see max(v, 0)). Default substep: at most 0.05 s.
 """
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 
 from envs.plants import _common as C
 from envs.plants.base import Plant
@@ -40,12 +39,13 @@ def _step_generic(ops, s4, steer, cmd_raw, throttle, brake, p, dt_s, n_sub, rk4,
         if tensor:
             def f(s, steer=steer):
                 x, y, th, v = s.unbind(0)
-                return torch.stack(kinematic_bicycle_rhs(x, y, th, v, steer, throttle, brake, wb, m, cd, af, ab, ops), 0)
+                # RK4 stages may see v < 0 while braking to rest: no backwards motion
+                return torch.stack(kinematic_bicycle_rhs(x, y, th, v.clamp(min=0.0), steer, throttle, brake, wb, m, cd, af, ab, ops), 0)
             s4 = (C.rk4_tensor if rk4 else C.euler_tensor)(f, s4, h)
             s4[3].clamp_(min=0.0)  # s4 is a fresh tensor
         else:
             def f(s, steer=steer):
-                return kinematic_bicycle_rhs(*s, steer, throttle, brake, wb, m, cd, af, ab, ops)
+                return kinematic_bicycle_rhs(s[0], s[1], s[2], ops.clamp_min(s[3], 0.0), steer, throttle, brake, wb, m, cd, af, ab, ops)
             s4 = (C.rk4_tuple if rk4 else C.euler_tuple)(f, s4, h)
             s4[3] = ops.clamp_min(s4[3], 0.0)
     return s4, steer
@@ -83,7 +83,7 @@ class KinematicPlant(Plant):
     def step(self, state, action, params, dt_s):
         n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
         pmat = C.params_matrix(params, _KEYS, state.dtype)
-        action = action.to(state.dtype)
+        action = action.to(state.dtype).expand(state.shape[0], 3)
         if C.use_math_path(state, self.compiled):
             rk4 = self.integrator == "rk4"
 

@@ -8,7 +8,7 @@ See `io` (file formats, GeoJSON projection), `smoothing` (method, minimum radius
 """
 
 from .download import OFFICIAL_LENGTH_M, TRACK_NAMES, resolve_track_file
-from .frenet import project, wrap_angle
+from .frenet import project, project_near, wrap_angle
 from .io import load_track
 from .procedural import generate_procedural_track
 from .smoothing import R_MIN_M, STRAIGHT_KAPPA_1_M, curvature_stats
@@ -24,6 +24,7 @@ __all__ = [
     "load_track",
     "resolve_track_file",
     "project",
+    "project_near",
     "wrap_angle",
     "generate_procedural_track",
     "curvature_stats",

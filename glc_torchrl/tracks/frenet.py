@@ -27,7 +27,7 @@ from torch import Tensor
 
 from .track import Track
 
-__all__ = ["project", "wrap_angle"]
+__all__ = ["project", "project_near", "wrap_angle"]
 
 _COARSE_SPACING_M = 5.0
 _GLOBAL_CHUNK_ELEMS = 1 << 22  # points x vertices per chunk of the global search
@@ -53,7 +53,6 @@ def _padded(track: Track, pad: int) -> dict[str, Tensor]:
         g = torch.arange(-pad, n + pad + 1, device=track.xy_m.device)
         i = torch.remainder(g, n)
         laps = torch.div(g - i, n, rounding_mode="floor").to(track.xy_m.dtype)
-        cache.clear()  # one window size at a time is the common case
         cache[key] = {
             "x": track.xy_m[i, 0].contiguous(),
             "y": track.xy_m[i, 1].contiguous(),
@@ -143,4 +142,24 @@ def project(
         coarse = torch.cat(parts) if parts else grid.new_zeros(0)
         j = _nearest(tab, px, py, coarse[:, None] + fine_offs)
         s, d, h = _refine(track, tab, px, py, j)
+    return s.reshape(batch_shape), d.reshape(batch_shape), h.reshape(batch_shape)
+
+
+def project_near(track: Track, xy: Tensor, s_guess: Tensor, reach_samples: int = 2) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact projection of points whose foot point is within ``reach_samples`` samples of s_guess.
+
+    For points rigidly attached to one already projected (the wheels and the front axle of a car
+    whose centre was just projected): no window search, only the vertices next to the guess and
+    the exact segment projection. Same outputs as :func:`project`.
+    """
+    xy = torch.as_tensor(xy, dtype=track.xy_m.dtype, device=track.xy_m.device)
+    batch_shape = xy.shape[:-1]
+    p = xy.reshape(-1, 2)
+    px, py = p[:, 0].contiguous(), p[:, 1].contiguous()
+    n = track.num_points
+    s_guess = torch.as_tensor(s_guess, dtype=p.dtype, device=p.device).expand(batch_shape).reshape(-1)
+    tab = _padded(track, reach_samples + 2)
+    base = torch.floor(torch.remainder(s_guess, track.length_m) / track.ds_m + 0.5).long().clamp_(0, n)
+    j = _nearest(tab, px, py, base[:, None] + torch.arange(-reach_samples, reach_samples + 1, device=p.device))
+    s, d, h = _refine(track, tab, px, py, j)
     return s.reshape(batch_shape), d.reshape(batch_shape), h.reshape(batch_shape)

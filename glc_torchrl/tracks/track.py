@@ -88,20 +88,21 @@ class Track:
         heading, so it lies within [heading_rad[0], heading_rad[0] + lap turn].
         """
         ext = self._extended()
+        table = ext.get("table")
+        if table is None:  # one [N + 1, 6] table: two row gathers instead of twelve
+            table = torch.stack([ext["xy"][:, 0], ext["xy"][:, 1], ext["heading"], ext["curvature"],
+                                 ext["wl"], ext["wr"]], dim=-1).contiguous()
+            ext["table"] = table
         i, f = self.index_frac(s)
-        j = i + 1
-
-        def lerp(t: Tensor) -> Tensor:
-            return t[i] + f * (t[j] - t[i])
-
-        xy = ext["xy"]
+        a, b = table[i], table[i + 1]
+        v = a + f.unsqueeze(-1) * (b - a)
         return {
-            "x_m": xy[i, 0] + f * (xy[j, 0] - xy[i, 0]),
-            "y_m": xy[i, 1] + f * (xy[j, 1] - xy[i, 1]),
-            "heading_rad": lerp(ext["heading"]),
-            "curvature_1_m": lerp(ext["curvature"]),
-            "width_left_m": lerp(ext["wl"]),
-            "width_right_m": lerp(ext["wr"]),
+            "x_m": v[..., 0],
+            "y_m": v[..., 1],
+            "heading_rad": v[..., 2],
+            "curvature_1_m": v[..., 3],
+            "width_left_m": v[..., 4],
+            "width_right_m": v[..., 5],
         }
 
     def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> "Track":
