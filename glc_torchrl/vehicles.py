@@ -247,6 +247,10 @@ def with_overrides(vehicle: VehicleParams | str, **overrides: float) -> VehicleP
     if unknown:
         raise ValueError(f"unknown VehicleParams field(s) {unknown}; valid fields: {', '.join(sorted(names))}")
     kw = {k: (v if k == "name" else int(v) if k == "commonroad_id" else float(v)) for k, v in overrides.items()}
+    bad = sorted(k for k, v in kw.items() if isinstance(v, float) and not math.isfinite(v))
+    if bad:
+        raise ValueError(f"vehicle {vehicle.name!r}: override(s) {bad} must be finite numbers, got "
+                         + ", ".join(f"{k}={kw[k]}" for k in bad))
     if "wheelbase_m" in kw and "lf_m" not in kw and "lr_m" not in kw:
         s = kw["wheelbase_m"] / vehicle.wheelbase_m
         kw["lf_m"], kw["lr_m"] = vehicle.lf_m * s, kw["wheelbase_m"] - vehicle.lf_m * s

@@ -84,6 +84,7 @@ def test_cli_as_the_user_types_it(tmp_path, tracks_dir):
     (["plant.name=carla"], "carla"),
     (["perturb.name=D9"], "D9"),
     (["controller=pid_only"], "Could not find 'controller/pid_only'"),
+    (["controller.name=pid_only"], "unknown controller 'pid_only'"),
     (["track=file", "track.path=/nonexistent/circuit.geojson"], "/nonexistent/circuit.geojson"),
 ])
 def test_cli_bad_names_are_clear(tmp_path, tracks_dir, args, needle):
@@ -111,3 +112,53 @@ def test_multirun(tmp_path, tracks_dir, launcher):
     results = sorted(sweep.glob("*/results.json"))
     assert len(results) == 2
     assert {json.loads(r.read_text())["perturb"] for r in results} == {"none", "D1"}
+
+
+def test_non_finite_state_ends_run_with_reason_and_keeps_outputs(tmp_path, tracks_dir):
+    from envs.perturbations import PERTURBATIONS, Perturbation, register_perturbation
+    from launch.run import run
+
+    def poison(params, mask):  # a broken parameter set: the plant state turns NaN on the first step
+        params.set_("mass_kg", params.get("mass_kg").masked_fill(mask, float("nan")))
+
+    register_perturbation(Perturbation("test_nan_mass", "dynamics", "test only", poison))
+    try:
+        cfg = _cfg(["track=kyalami", "run.max_steps=50", "run.progress=false", "perturb.name=test_nan_mass"])
+        res = run(cfg, tmp_path)
+    finally:
+        PERTURBATIONS.pop("test_nan_mass")
+    assert res["terminated_reason"] == "non_finite" and not res["lap_completed"]
+    assert json.loads((tmp_path / "results.json").read_text())["terminated_reason"] == "non_finite"
+    assert (tmp_path / "trace.csv").exists() and (tmp_path / "run.mcap").exists()
+
+
+def test_nan_vehicle_override_refused():
+    from glc_torchrl.vehicles import with_overrides
+
+    with pytest.raises(ValueError, match="mass_kg.*finite"):
+        with_overrides("tesla_model3", mass_kg=float("nan"))
+
+
+def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
+    """Ctrl-C mid-lap: results.json says "interrupted", trace.csv and a finalized run.mcap remain."""
+    import signal
+    import time
+
+    from mcap.reader import make_reader
+
+    out = tmp_path / "out"
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "track=kyalami", "run.progress=false",
+                             f"hydra.run.dir={out}"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "run.mcap").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)  # let it drive a little
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    res = json.loads((out / "results.json").read_text())
+    assert res["terminated_reason"] == "interrupted" and res["steps"] > 0
+    assert len(pd.read_csv(out / "trace.csv")) == res["steps"]
+    with open(out / "run.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None

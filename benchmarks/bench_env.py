@@ -1,0 +1,70 @@
+"""Full env step (plant + Frenet observation + reference look-up) with Stanley + PID, per batch size.
+
+    python benchmarks/bench_env.py                    # kinematic and dynamic at B = 1, 64, 4096
+    python benchmarks/bench_env.py --plants dynamic --batch 1 4096 --threads 1
+
+Prints medians over repeats of: the whole env.step, the plant step alone, the observation alone,
+the policy alone (ms) and env-steps/s of env.step. Runs on Kyalami from GLC_TRACKS_DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torchrl.envs.utils import step_mdp
+
+from envs.builders import make_perturbed_params
+from envs.plants import make_plant
+from envs.track_env import TrackEnv
+from glc_torchrl.controllers import compose, make_pid, make_stanley
+from glc_torchrl.reference import build_reference
+from glc_torchrl.tracks import load_track
+from glc_torchrl.vehicles import get_vehicle
+
+
+def _median_ms(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--plants", nargs="+", default=["kinematic", "dynamic"])
+    ap.add_argument("--batch", nargs="+", type=int, default=[1, 64, 4096])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--track", default="kyalami")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    track = load_track(args.track)
+    ref = build_reference(track)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, track {args.track}")
+    print("| plant | B | env.step ms | env-steps/s | plant ms | observe ms | policy ms |")
+    print("|---|---|---|---|---|---|---|")
+    for plant_name in args.plants:
+        for B in args.batch:
+            env = TrackEnv(track, ref, make_plant(plant_name),
+                           make_perturbed_params(get_vehicle("tesla_model3"), "none", B))
+            policy = compose(make_stanley(), make_pid())
+            td = policy(env.reset())
+            for _ in range(5):  # warm-up, and move off the start line
+                td = policy(step_mdp(env.step(td)))
+            repeats = 200 if B <= 64 else 30
+            t_env = _median_ms(lambda: env.step(td.clone()), repeats)
+            action = torch.stack([td["steer_cmd_rad"], td["throttle"], td["brake"]], -1)
+            t_plant = _median_ms(lambda: env.plant.step(td["plant_state"], action, td["params"], env.dt_s), repeats)
+            t_obs = _median_ms(lambda: env._observe(td["plant_state"], td["params"], td["progress_s_m"], td["t_s"],
+                                                    td["step_count"], td["steer_cmd_rad"], prev_s=td["frenet_s_m"]),
+                               repeats)
+            t_pol = _median_ms(lambda: policy(td.clone()), repeats)
+            print(f"| {plant_name} | {B} | {t_env:.3f} | {B / t_env * 1e3:,.0f} | {t_plant:.3f} | {t_obs:.3f} | {t_pol:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
