@@ -30,7 +30,7 @@ def make_track(cfg) -> Track:
 def make_reference(track: Track, cfg, dt_s: float) -> ReferenceTrajectory:
     return build_reference(track, SpeedProfileConfig(
         v_max_m_s=cfg.v_max_m_s, a_lat_max_m_s2=cfg.a_lat_max_m_s2, a_long_max_m_s2=cfg.a_long_max_m_s2,
-        a_brake_max_m_s2=cfg.a_brake_max_m_s2, dt_s=dt_s))
+        a_brake_max_m_s2=cfg.a_brake_max_m_s2), dt_s=dt_s)
 
 
 def make_vehicle(cfg) -> VehicleParams:

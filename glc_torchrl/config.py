@@ -13,6 +13,8 @@ from typing import Any, Dict, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from glc_torchrl.reference import SpeedProfileConfig
+
 
 @dataclass
 class TrackConfig:
@@ -66,14 +68,6 @@ class StanleyConfig(ControllerConfig):
 
 
 @dataclass
-class ReferenceConfig:
-    v_max_m_s: float = 10.0  # the paper's autopilot limit
-    a_lat_max_m_s2: float = 4.0
-    a_long_max_m_s2: float = 2.0
-    a_brake_max_m_s2: float = 3.0
-
-
-@dataclass
 class EnvConfig:
     dt_s: float = 0.1  # the paper's t_s
     horizon: int = 40  # reference waypoints observed (MPC horizon p)
@@ -109,7 +103,7 @@ class Config:
     perturb: PerturbConfig = MISSING
     run: RunConfig = MISSING
     logger: LoggerConfig = MISSING
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    reference: SpeedProfileConfig = field(default_factory=SpeedProfileConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
 
 

@@ -6,7 +6,8 @@ t_s = 0.1 s (position, heading, speed). Ours is built from the smoothed centre l
     v(s) = min(v_max, sqrt(a_lat_max / |kappa(s)|)),
 
 then limited by a forward pass (acceleration a_long_max) and a backward pass (deceleration
-a_brake_max), both run twice around the closed loop so the profile is periodic, and finally
+a_brake_max), each reduced by the lateral acceleration in use (a friction ellipse), both run twice
+around the closed loop so the profile is periodic, and finally
 time-parameterised at t_s into waypoints ``(x, y, heading, v, kappa, s)``. The waypoint list covers
 one lap plus enough extra laps for any look-ahead window; ``s`` keeps increasing past the lap
 length (it is the unwrapped arc length), so a car that is near the finish line still sees the
@@ -32,30 +33,41 @@ STRAIGHT_CURVATURE_1_M = 0.03
 
 @dataclass
 class SpeedProfileConfig:
-    v_max_m_s: float = 10.0
+    """The reference speed profile (also the `reference` section of the run config)."""
+
+    v_max_m_s: float = 10.0  # the paper's autopilot limit
     a_lat_max_m_s2: float = 4.0
     a_long_max_m_s2: float = 2.0
     a_brake_max_m_s2: float = 3.0
-    dt_s: float = 0.1
 
 
 def speed_profile(track: Track, cfg: SpeedProfileConfig) -> torch.Tensor:
-    """Periodic speed profile v(s) [N] (m/s) on the track's samples."""
-    kappa = track.curvature_1_m.abs().clamp_min(1e-9)
-    v = torch.clamp(torch.sqrt(cfg.a_lat_max_m_s2 / kappa), max=cfg.v_max_m_s).to(torch.float64)
-    v = v.clone()
+    """Periodic speed profile v(s) [N] (m/s) on the track's samples.
+
+    The longitudinal limits shrink with the lateral acceleration already used (a friction
+    ellipse, a_long <= a_max * sqrt(1 - (v^2 |kappa| / a_lat_max)^2)), so the profile brakes before a
+    corner instead of in it: braking and cornering at once is what slides a car off on low friction.
+    """
+    kappa_t = track.curvature_1_m.abs().to(torch.float64)
+    v = torch.clamp(torch.sqrt(cfg.a_lat_max_m_s2 / kappa_t.clamp_min(1e-9)), max=cfg.v_max_m_s)
     n = v.shape[0]
     ds = float(track.ds_m)
-    # Forward/backward passes are sequential recurrences; numpy-free python over ~5000 samples is
-    # fast enough (done once per run). Two sweeps around the loop make the result periodic.
-    vals = v.tolist()
+    # Forward/backward passes are sequential recurrences over ~5000 samples, done once per run.
+    # Two sweeps around the loop make the result periodic.
+    vals, kappa = v.tolist(), kappa_t.tolist()
+
+    def reach(v_from: float, k_from: float, a_max: float) -> float:
+        used = min(1.0, v_from * v_from * k_from / cfg.a_lat_max_m_s2)
+        a = a_max * math.sqrt(max(0.0, 1.0 - used * used))
+        return math.sqrt(v_from * v_from + 2.0 * a * ds)
+
     for _ in range(2):
         for i in range(1, 2 * n + 1):
             a, b = (i - 1) % n, i % n
-            vals[b] = min(vals[b], math.sqrt(vals[a] ** 2 + 2.0 * cfg.a_long_max_m_s2 * ds))
+            vals[b] = min(vals[b], reach(vals[a], kappa[a], cfg.a_long_max_m_s2))
         for i in range(2 * n, 0, -1):
             a, b = i % n, (i - 1) % n
-            vals[b] = min(vals[b], math.sqrt(vals[a] ** 2 + 2.0 * cfg.a_brake_max_m_s2 * ds))
+            vals[b] = min(vals[b], reach(vals[a], kappa[a], cfg.a_brake_max_m_s2))
     return torch.tensor(vals, dtype=torch.float64)
 
 
@@ -112,8 +124,9 @@ class ReferenceTrajectory:
         return self.waypoints[idx]
 
 
-def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, extra_laps: float = 1.0) -> ReferenceTrajectory:
-    """Speed profile + time parameterisation at ``cfg.dt_s`` over one lap plus ``extra_laps``."""
+def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, dt_s: float = 0.1,
+                    extra_laps: float = 1.0) -> ReferenceTrajectory:
+    """Speed profile + time parameterisation every ``dt_s`` over one lap plus ``extra_laps``."""
     cfg = cfg or SpeedProfileConfig()
     v = speed_profile(track, cfg)
     n = v.shape[0]
@@ -127,7 +140,7 @@ def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, extr
     t_nodes = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(dt_all, 0)])
     s_nodes = torch.arange(laps * n + 1, dtype=torch.float64) * ds
     lap_time = float(t_nodes[n])
-    t_wp = torch.arange(0.0, float(t_nodes[-1]), cfg.dt_s, dtype=torch.float64)
+    t_wp = torch.arange(0.0, float(t_nodes[-1]), dt_s, dtype=torch.float64)
     s_wp = _interp(t_wp, t_nodes, s_nodes)
     # Keep one lap plus extra_laps of waypoints.
     s_wp = s_wp[s_wp <= length * (1.0 + extra_laps)]
@@ -137,10 +150,10 @@ def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, extr
         [pts["x_m"], pts["y_m"], heading, _interp_periodic(s_wp, v, ds, length), pts["curvature_1_m"], s_wp],
         dim=-1,
     )
-    lap_waypoints = int(math.ceil(lap_time / cfg.dt_s))
+    lap_waypoints = int(math.ceil(lap_time / dt_s))
     return ReferenceTrajectory(
         waypoints=wp.to(torch.float64),
-        dt_s=cfg.dt_s,
+        dt_s=dt_s,
         lap_length_m=length,
         lap_waypoints=lap_waypoints,
         speed_at_s=v,
