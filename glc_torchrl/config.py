@@ -82,7 +82,9 @@ class RunConfig:
     seed: int = 0
     max_steps: Optional[int] = None  # None: three reference lap times
     batch_size: int = 1  # envs in the batch (identical conditions unless a sweep says otherwise)
-    steps_per_batch: int = 1  # collector frames per env per iteration (1: online learners update every step)
+    # Collector frames per env per iteration: more amortises the Collector's per-iteration cost;
+    # online learners that update after every step set 1.
+    steps_per_batch: int = 20
     num_threads: int = 1  # torch intra-op threads
     progress: bool = True
 

@@ -57,8 +57,10 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     from torchrl.collectors import Collector
 
     B = env.batch_size[0]
+    steps_per_batch = max(1, int(cfg.run.steps_per_batch))
+    batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
     collector = Collector(
-        env, policy, frames_per_batch=B * cfg.run.steps_per_batch, total_frames=B * (env.max_steps + 1),
+        env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
         reset_at_each_iter=False, auto_register_policy_transforms=False,
     )
     mcap = _open_mcap(cfg, out, track) if cfg.logger.mcap else None
