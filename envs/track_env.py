@@ -174,7 +174,7 @@ class TrackEnv(EnvBase):
         progress = torch.where(s0 > 0.5 * self.lap_length_m, s0 - self.lap_length_m, s0)
         zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
-        out = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
+        out, _ = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
         no = torch.zeros(B, dtype=torch.bool, device=self.device)
         out.update(self._done_entries(no, no))
         return out
@@ -198,11 +198,11 @@ class TrackEnv(EnvBase):
         new_state = torch.where(finite.unsqueeze(-1), new_state, state)
         prev_s = td.get("frenet_s_m")
         t = td.get("t_s") + self.dt_s
-        obs = self._observe(new_state, params, td.get("progress_s_m"), t, steps, steer_cmd, prev_s=prev_s)
+        obs, (width_left, width_right) = self._observe(new_state, params, td.get("progress_s_m"), t, steps,
+                                                       steer_cmd, prev_s=prev_s)
 
         lap_done = obs.get("progress_s_m") >= self.laps * self.lap_length_m
         d = obs.get("lateral_error_m")
-        width_left, width_right = self._last_widths
         half_width = torch.where(d >= 0, width_left, width_right)
         off_track = d.abs() > half_width + self.off_track_margin_m
         non_finite = ~finite
@@ -227,8 +227,11 @@ class TrackEnv(EnvBase):
             "done": (terminated | truncated).unsqueeze(-1),
         }
 
-    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s) -> TensorDictBase:
-        """Everything a controller sees, computed from the plant state (one Frenet call)."""
+    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
+        """Everything a controller sees, computed from the plant state.
+
+        Returns the observation TensorDict and the track half widths (left, right) at the car's s.
+        """
         B = self.batch_size[0]
         o = self.plant.observe(state, params)
         x, y, psi = o["x_m"], o["y_m"], o["heading_rad"]
@@ -273,9 +276,8 @@ class TrackEnv(EnvBase):
         ds_w = torch.remainder(s_all[:, 2:] - s_cw.unsqueeze(-1) + half_lap, self.lap_length_m) - half_lap
         wheels_sd = torch.stack([ds_w, d_all[:, 2:] - d_cw.unsqueeze(-1)], dim=-1)
         at_s = self.track.sample(s_cw)
-        self._last_widths = (at_s["width_left_m"], at_s["width_right_m"])  # for the off-track test
 
-        return TensorDict(
+        obs = TensorDict(
             {
                 "pose": obs_pose,
                 "speed_m_s": o["speed_m_s"],
@@ -305,3 +307,4 @@ class TrackEnv(EnvBase):
             batch_size=self.batch_size,
             device=self.device,
         )
+        return obs, (at_s["width_left_m"], at_s["width_right_m"])
