@@ -16,7 +16,7 @@ from envs.perturbations import apply_perturbations, get_perturbation
 from envs.plants import make_plant as _make_plant_by_name
 from envs.plants.base import Plant
 from envs.track_env import TrackEnv
-from glc_torchrl.controllers import compose, make_pid, make_stanley
+from glc_torchrl.controllers import compose, make_mpc, make_pid, make_stanley
 from glc_torchrl.reference import ReferenceTrajectory, SpeedProfileConfig, build_reference
 from glc_torchrl.tracks import Track, load_track
 from glc_torchrl.vehicles import VehicleParams, get_vehicle, make_params, with_overrides
@@ -66,9 +66,27 @@ def make_env(track: Track, reference: ReferenceTrajectory, plant: Plant, params:
     )
 
 
+def _make_mpc_lateral(cfg, env: TrackEnv) -> TensorDictModuleBase:
+    if cfg.horizon > env.horizon:
+        raise ValueError(f"mpc: controller.horizon ({cfg.horizon}) must be <= env.horizon ({env.horizon}), "
+                         "the reference waypoints the env provides")
+    options = cfg.solver_options
+    if options is not None and not isinstance(options, dict):
+        from omegaconf import OmegaConf
+
+        options = OmegaConf.to_container(options, resolve=True)
+    return make_mpc(
+        horizon=cfg.horizon, dt_s=env.dt_s, q_pos=cfg.q_pos, qf_pos=cfg.qf_pos, r_steer=cfg.r_steer,
+        r_rate=cfg.r_rate, steer_limit_rad=cfg.steer_limit_rad, steer_rate_limit_rad_s=cfg.steer_rate_limit_rad_s,
+        solver=cfg.solver, solver_options=options, warm_start=cfg.warm_start, integrator=cfg.integrator,
+        substeps=cfg.substeps, speed_blend_tau_s=cfg.speed_blend_tau_s, reference_sampling=cfg.reference_sampling,
+    )
+
+
 #: controller name -> factory(cfg_controller, env) -> lateral TensorDictModule.
 LATERAL_CONTROLLERS: dict[str, Callable[[Any, TrackEnv], TensorDictModuleBase]] = {
     "stanley": lambda cfg, env: make_stanley(cfg.gain_k, cfg.softening_m_s),
+    "mpc": _make_mpc_lateral,
 }
 
 

@@ -68,6 +68,27 @@ class StanleyConfig(ControllerConfig):
 
 
 @dataclass
+class MPCConfig(ControllerConfig):
+    """LTV-MPC, steering only (paper V-B-1); see glc_torchrl/controllers/mpc.py."""
+
+    name: str = "mpc"
+    horizon: int = 40  # p; at most env.horizon (the reference comes from ref_window)
+    q_pos: float = 2.5  # Q = diag(q_pos, q_pos) on (x, y), k = 1..p-1
+    qf_pos: float = 3.5  # Q_f at k = p
+    r_steer: float = 1.0  # R_d on delta_k
+    r_rate: float = 1.0  # R_d on delta_k - delta_{k-1}
+    steer_limit_rad: float = 1.0  # |delta| <= 1 rad
+    steer_rate_limit_rad_s: float = 0.5  # |delta_k - delta_{k-1}| <= this * t_s
+    solver: str = "qpoases"  # osqp | hpipm | qpoases | ipopt (reference) | daqp | qrqp | proxqp
+    solver_options: Dict[str, Any] = field(default_factory=dict)  # merged into the casadi conic options
+    warm_start: bool = True  # start from the previous solution (and multipliers) shifted by one step
+    integrator: str = "rk4"  # rk4 | euler discretisation of Eq. (1) at t_s
+    substeps: int = 1
+    speed_blend_tau_s: float = 1.0  # v_k = v_ref,k + (v_meas - v_ref,0) exp(-k t_s / tau)
+    reference_sampling: str = "arc_length"  # arc_length | time
+
+
+@dataclass
 class EnvConfig:
     dt_s: float = 0.1  # the paper's t_s
     horizon: int = 40  # reference waypoints observed (MPC horizon p)
@@ -110,7 +131,7 @@ class Config:
 
 
 #: controller name -> schema; later issues add theirs here.
-CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig}
+CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig, "mpc": MPCConfig}
 
 
 def register_configs() -> None:

@@ -84,6 +84,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
 
     trace = recorder.trace(row=0)
     results = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+    _merge_run_stats(results, policy)
     if B > 1:
         results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(B)]
     if cfg.logger.trace_csv:
@@ -203,6 +204,22 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
     }
 
 
+def _merge_run_stats(results: dict, policy) -> None:
+    """Adds what controllers report about the run: any submodule of the policy with an optional
+    ``run_stats() -> dict`` (e.g. the MPC: ``{"mpc": {...}, "timing": {"mpc_solve_ms_p50", ...}}``).
+    Dict values are merged into the section of the same name; existing keys are never replaced."""
+    for module in policy.modules():
+        stats_fn = getattr(module, "run_stats", None)
+        if not callable(stats_fn):
+            continue
+        for key, value in stats_fn().items():
+            if isinstance(value, dict) and isinstance(results.get(key), dict):
+                for k, v in value.items():
+                    results[key].setdefault(k, v)
+            else:
+                results.setdefault(key, value)
+
+
 def _version(pkg: str) -> str | None:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -256,6 +273,11 @@ def print_summary(res: dict) -> None:
         f"turn {fmt(m['turn']['rmse_m'])}), max steer rate {fmt(m['max_steer_rate_rad_s'])} rad/s, "
         f"lap time {fmt(m['lap_time_s'])} s, policy p50 {fmt(res['timing']['policy_ms_p50'])} ms"
     )
+    if isinstance(res.get("mpc"), dict):
+        mpc, t = res["mpc"], res["timing"]
+        print(f"mpc ({mpc.get('solver')}): solve p50 {fmt(t.get('mpc_solve_ms_p50'))} ms, "
+              f"p99 {fmt(t.get('mpc_solve_ms_p99'))} ms, iterations p50 {mpc.get('iterations_p50')}, "
+              f"solver failures {mpc.get('solver_failures')}, fallbacks {mpc.get('fallbacks')}")
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="config")

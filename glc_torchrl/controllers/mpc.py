@@ -245,8 +245,11 @@ def feedforward_steer(curvature_1_m: np.ndarray, wheelbase_m: float) -> np.ndarr
 
 def unwrap_against(angles: np.ndarray, anchor: float) -> np.ndarray:
     """Unwrap a sequence of angles and shift it by 2 pi k so that its first is within pi of anchor."""
-    a = np.unwrap(angles)
-    return a + 2.0 * math.pi * np.round((anchor - a[0]) / (2.0 * math.pi))
+    two_pi = 2.0 * math.pi
+    jumps = np.round(np.diff(angles) / two_pi)
+    a = angles.copy()
+    a[1:] -= two_pi * np.cumsum(jumps)
+    return a + two_pi * round((anchor - a[0]) / two_pi)
 
 
 @dataclass
@@ -274,7 +277,7 @@ class MPCController(nn.Module):
 
     def __init__(self, *, horizon: int = 40, dt_s: float = 0.1, q_pos: float = 2.5, qf_pos: float = 3.5,
                  r_steer: float = 1.0, r_rate: float = 1.0, steer_limit_rad: float = 1.0,
-                 steer_rate_limit_rad_s: float = 0.5, solver: str = "osqp", solver_options: dict | None = None,
+                 steer_rate_limit_rad_s: float = 0.5, solver: str = "qpoases", solver_options: dict | None = None,
                  warm_start: bool = True, integrator: str = "rk4", substeps: int = 1,
                  speed_blend_tau_s: float = 1.0, reference_sampling: str = "arc_length",
                  log_failures: int = 20):
