@@ -53,9 +53,14 @@ class Track:
     @property
     def heading_turn_rad(self) -> float:
         """Total heading change over one lap (about +2 pi counter-clockwise, -2 pi clockwise)."""
+        cached = self.__dict__.get("_turn_cache")
+        if cached is not None and cached[0] is self.heading_rad:
+            return cached[1]  # read on every projection: avoid a tensor -> float sync each time
         h = self.heading_rad
         last_to_first = math.remainder(float(h[0] - h[-1]), 2 * math.pi)
-        return float(h[-1] - h[0]) + last_to_first
+        turn = float(h[-1] - h[0]) + last_to_first
+        self.__dict__["_turn_cache"] = (self.heading_rad, turn)
+        return turn
 
     def _extended(self) -> dict[str, Tensor]:
         """Per-sample tables with sample N (= sample 0, heading + lap turn) appended."""
