@@ -32,13 +32,6 @@ class StanleySine(TensorDictModuleBase):
         return td
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors on 2 shared cores: intra-op threads only add contention (ARCHITECTURE.md)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _env(track, plant="dynamic", batch=1, perturb="none", **kw):
