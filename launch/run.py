@@ -286,7 +286,10 @@ def main(cfg: DictConfig) -> float:
     try:
         res = run(cfg, out_dir)
     except USER_ERRORS as e:
+        if os.environ.get("GLC_DEBUG"):  # the full traceback, for developers
+            raise
         print(f"error: {e}", file=sys.stderr)
+        print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
         raise SystemExit(2) from None
     print_summary(res)
     print(f"outputs: {out_dir}")
