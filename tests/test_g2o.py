@@ -11,7 +11,7 @@ from torch import nn
 from glc_torchrl.models.g2o import G2O, HeteroGraphSpec, edge_key, ensemble_forward, flatten_nodes, make_ensemble
 from glc_torchrl.models.graphs import GLC_SPEC, GVM_NODE_ORDER, GVM_SPEC, make_glc_spec
 
-pyg_nn = pytest.importorskip("torch_geometric.nn")
+import torch_geometric.nn as pyg_nn  # noqa: E402  (a test dependency: pyproject [test])
 
 # a small irregular graph: a node with no incoming edge of a type, a repeated edge, edge_dim 2 and 0
 ODD_SPEC = HeteroGraphSpec(
