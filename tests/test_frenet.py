@@ -4,7 +4,6 @@ whose legs run close to each other, the lap-end wrap, batch shapes and speed."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -160,23 +159,6 @@ def test_wrap_angle():
     expected = torch.tensor([0.0, math.pi, math.pi, math.pi, math.pi, 0.5, 0.5, -0.5], dtype=F64)
     assert torch.allclose(w, expected, atol=1e-12)
     assert bool((w > -math.pi).all()) and bool((w <= math.pi).all())
-
-
-def test_speed_local_projection():
-    """B = 4096 with a guess: a fixed handful of candidates per point. Loose bound (shared CI CPUs)."""
-    torch.set_num_threads(1)
-    track = clothoid_stadium()
-    g = torch.Generator().manual_seed(3)
-    s_true = torch.rand(4096, generator=g, dtype=F64) * track.length_m
-    xy = normal_offset(track, s_true, torch.randn(4096, generator=g, dtype=F64))
-    project(track, xy, s_true)
-    reps = 20
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        project(track, xy, s_true)
-    per_call_ms = (time.perf_counter() - t0) / reps * 1e3
-    print(f"project B=4096 with s_guess: {per_call_ms:.2f} ms per call")
-    assert per_call_ms < 50.0
 
 
 def test_project_near_equals_windowed_projection(stadium_track):

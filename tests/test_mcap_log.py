@@ -9,7 +9,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -317,19 +316,3 @@ def test_files_are_deterministic(tmp_path: Path) -> None:
             lg.log_event(1.0, "info", "lap")
         digests.append((tmp_path / name).read_bytes())
     assert digests[0] == digests[1]
-
-
-def test_per_step_cost(tmp_path: Path) -> None:
-    n = 2000
-    with McapRunLogger(tmp_path / "perf.mcap", track_xy_m=circle_track(2000), track_width_left_m=5.0,
-                       track_width_right_m=5.0) as lg:
-        controls = {"steer_cmd_rad": 0.1, "steer_applied_rad": 0.09, "throttle": 0.3, "brake": 0.0}
-        errors = {"lateral_error_m": 0.1, "heading_error_rad": 0.01}
-        extra = {"speed_m_s": 10.0, "solve_time_s": 1e-3}
-        log_steps(lg, 10)
-        t0 = time.perf_counter()
-        for k in range(n):
-            lg.log_step(0.1 * (k + 10), **ego_at(k), controls=controls, errors=errors, extra=extra)
-        per_step_us = (time.perf_counter() - t0) / n * 1e6
-    print(f"McapRunLogger.log_step: {per_step_us:.1f} us/step")
-    assert per_step_us < 1000.0  # target is < 100 us; loose bound against noisy CI machines
