@@ -66,7 +66,7 @@ def make_env(track: Track, reference: ReferenceTrajectory, plant: Plant, params:
     )
 
 
-def _make_mpc_lateral(cfg, env: TrackEnv) -> TensorDictModuleBase:
+def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
     if cfg.horizon > env.horizon:
         raise ValueError(f"mpc: controller.horizon ({cfg.horizon}) must be <= env.horizon ({env.horizon}), "
                          "the reference waypoints the env provides")
@@ -83,18 +83,62 @@ def _make_mpc_lateral(cfg, env: TrackEnv) -> TensorDictModuleBase:
     )
 
 
-#: controller name -> factory(cfg_controller, env) -> lateral TensorDictModule.
+GLC_ERRORS = {"paper": "xy", "lateral": "lateral"}
+
+
+def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None = None) -> TensorDictModuleBase:
+    """GVM + GLC + online learner; pre-trained on a procedural circuit unless a checkpoint exists."""
+    from pathlib import Path
+
+    from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, make_glc_policy
+    from glc_torchrl.controllers.online import DitheredStanley, OnlineLearningPolicy
+    from glc_torchrl.models.gvm import GraphVehicleModel
+    from glc_torchrl.tracks import generate_procedural_track
+
+    if cfg.error not in GLC_ERRORS:
+        raise ValueError(f"glc: unknown error {cfg.error!r}; valid: {', '.join(GLC_ERRORS)}")
+    torch.manual_seed(int(cfg.seed))
+    net = dict(hidden_dim=cfg.hidden_dim, heads=cfg.heads, num_layers=cfg.num_layers, out_dim=cfg.out_dim)
+    gvm = GraphVehicleModel(**net, bias=bool(cfg.gvm_bias))
+    glc = GraphLateralController(**net)
+    learner = OnlineGLCLearner(gvm, glc, env.dt_s, lr_gvm=cfg.lr_gvm, lr_glc=cfg.pretrain_lr_glc,
+                               gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[cfg.error])
+    ckpt = Path(cfg.checkpoint) if cfg.checkpoint else None
+    if ckpt is not None and ckpt.is_file():
+        learner.load_state_dict(torch.load(ckpt, weights_only=False), load_optimizers=False)
+    else:
+        # Pre-training before deployment, at nominal conditions, never on an evaluation track.
+        track = generate_procedural_track(int(cfg.pretrain_track_seed))
+        params = (nominal_params if nominal_params is not None else env.default_params[:1]).clone()
+        pre_env = TrackEnv(track, build_reference(track, dt_s=env.dt_s), env.plant, params[:1], dt_s=env.dt_s,
+                           start_s_m=0.0, seed=int(cfg.seed))
+        stream = pre_env.rollout(int(cfg.pretrain_steps), compose(DitheredStanley(), make_pid(dt_s=env.dt_s)),
+                                 break_when_any_done=True)
+        learner.pretrain(stream, gvm_steps=int(cfg.pretrain_gvm_steps), glc_steps=int(cfg.pretrain_glc_steps))
+        if ckpt is not None:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(learner.state_dict(), ckpt)
+    for group in learner.opt_glc.param_groups:
+        group["lr"] = float(cfg.lr_glc)
+    return OnlineLearningPolicy(make_glc_policy(glc, env.dt_s), learner, online=bool(cfg.online))
+
+
+#: controller name -> factory(cfg_controller, env, **context) -> lateral TensorDictModule.
 LATERAL_CONTROLLERS: dict[str, Callable[[Any, TrackEnv], TensorDictModuleBase]] = {
-    "stanley": lambda cfg, env: make_stanley(cfg.gain_k, cfg.softening_m_s),
+    "stanley": lambda cfg, env, **_: make_stanley(cfg.gain_k, cfg.softening_m_s),
     "mpc": _make_mpc_lateral,
+    "glc": _make_glc_lateral,
 }
 
 
-def make_policy(cfg_controller, env: TrackEnv) -> TensorDictModuleBase:
+def make_policy(cfg_controller, env: TrackEnv, *, nominal_params: TensorDictBase | None = None
+                ) -> TensorDictModuleBase:
+    """Lateral controller + PID. ``nominal_params``: the unperturbed parameters, for controllers
+    that pre-train before deployment (GLC)."""
     name = cfg_controller.name
     if name not in LATERAL_CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; valid controllers: {', '.join(sorted(LATERAL_CONTROLLERS))}")
-    lateral = LATERAL_CONTROLLERS[name](cfg_controller, env)
+    lateral = LATERAL_CONTROLLERS[name](cfg_controller, env, nominal_params=nominal_params)
     sp = cfg_controller.speed
     longitudinal = make_pid(sp.kp, sp.ki, sp.kd, env.dt_s, sp.integral_limit, sp.brake_gain)
     return compose(lateral, longitudinal)

@@ -130,8 +130,34 @@ class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
 
 
+@dataclass
+class GLCConfig(ControllerConfig):
+    """GLC with the GVM learning online (paper III, IV); see glc_torchrl/controllers/glc.py."""
+
+    name: str = "glc"
+    # paper: the paper's x-y error Y_d - D X_hat; lateral: only its component along the path normal
+    # (with the x-y error the GLC saturates and leaves the track here; ARCHITECTURE.md)
+    error: str = "lateral"
+    hidden_dim: int = 32
+    heads: int = 2
+    num_layers: int = 2
+    out_dim: int = 16  # M, node embedding width
+    gvm_bias: bool = False  # additive bias channel in the GVM (a steering offset becomes representable)
+    lr_gvm: float = 1e-3
+    lr_glc: float = 1e-4
+    gvm_epsilon_m: float = 0.0  # the paper's gate: update the GVM only when its one-step error exceeds it
+    online: bool = True  # online learning while driving (the paper: always on)
+    seed: int = 0  # network initialisation
+    checkpoint: Optional[str] = None  # load if it exists; else pre-train and save it there
+    pretrain_track_seed: int = 1  # procedural circuit (never an evaluation track)
+    pretrain_steps: int = 600  # transitions driven by a dithered Stanley
+    pretrain_gvm_steps: int = 50
+    pretrain_glc_steps: int = 200
+    pretrain_lr_glc: float = 1e-3
+
+
 #: controller name -> schema; later issues add theirs here.
-CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig, "mpc": MPCConfig}
+CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig, "mpc": MPCConfig, "glc": GLCConfig}
 
 
 def register_configs() -> None:

@@ -52,12 +52,15 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     plant = make_plant(cfg.plant)
     params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
     env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
-    policy = TimedModule(make_policy(cfg.controller, env))
+    policy = TimedModule(make_policy(cfg.controller, env,
+                                     nominal_params=make_perturbed_params(vehicle, "none", 1)))
+    learners = [m for m in policy.modules() if callable(getattr(m, "online_update", None))]
 
     from torchrl.collectors import Collector
 
     B = env.batch_size[0]
-    steps_per_batch = max(1, int(cfg.run.steps_per_batch))
+    # Online learners update after every transition: one frame per env per Collector batch.
+    steps_per_batch = 1 if learners else max(1, int(cfg.run.steps_per_batch))
     batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
     collector = Collector(
         env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
@@ -70,6 +73,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     try:
         with _progress(cfg, reference.lap_waypoints) as bar:
             for batch in collector:
+                for learner in learners:  # the GVM then the GLC learn from this transition
+                    learner.online_update(batch)
                 n_new = recorder.add(batch, mcap)
                 bar.update(n_new)
                 if recorder.all_done:

@@ -146,3 +146,47 @@ def test_online_glc_keeps_the_car_on_a_stadium_lap(stadium_track):
           f"max {np.abs(e).max():.4f} m")
     assert reason == LAP_COMPLETED
     assert rmse < 0.2
+
+
+def _glc_cfg(overrides):
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    import glc_torchrl.config  # noqa: F401
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base=None):
+        return compose(config_name="config", overrides=[
+            "controller=glc", "track=kyalami", "run.max_steps=40", "run.progress=false", "logger=results_only",
+            "controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
+            *overrides])
+
+
+def test_controller_glc_runs_in_the_collector_and_learns_online(tmp_path, tracks_dir):
+    """`controller=glc`: pre-trained on a procedural circuit, then updated after every transition;
+    results.json carries the GVM one-step error and the GLC/GVM timings."""
+    from launch.run import run
+
+    on = run(_glc_cfg([]), tmp_path / "on")
+    off = run(_glc_cfg(["controller.online=false"]), tmp_path / "off")
+    assert on["steps"] > 0 and on["gvm"]["updates"] == on["steps"] and off["gvm"]["updates"] == 0
+    assert on["gvm"]["position_rmse_m"] > 0
+    for key in ("glc_inference_ms_p50", "glc_update_ms_p50", "gvm_update_ms_p50"):
+        assert on["timing"][key] is not None
+    # The same pre-trained start; only online learning differs, and it changes the driving.
+    trace_on = (tmp_path / "on" / "results.json").read_text()
+    assert on["metrics"]["overall"]["rmse_m"] != off["metrics"]["overall"]["rmse_m"], trace_on[:200]
+
+
+def test_glc_checkpoint_is_written_then_loaded(tmp_path, tracks_dir):
+    from launch.run import run
+
+    ckpt = tmp_path / "ckpt" / "glc.pt"
+    a = run(_glc_cfg([f"controller.checkpoint={ckpt}", "controller.online=false"]), tmp_path / "a")
+    assert ckpt.is_file()
+    b = run(_glc_cfg([f"controller.checkpoint={ckpt}", "controller.online=false",
+                      "controller.pretrain_glc_steps=0"]), tmp_path / "b")
+    assert a["metrics"]["overall"] == b["metrics"]["overall"]  # loaded, not re-trained
+    with pytest.raises(ValueError, match="architecture mismatch"):
+        run(_glc_cfg([f"controller.checkpoint={ckpt}", "controller.out_dim=8"]), tmp_path / "c")
