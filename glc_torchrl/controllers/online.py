@@ -11,7 +11,6 @@ the paper's Table IV — and the inference / update timings).
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import torch
@@ -19,26 +18,19 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from glc_torchrl.controllers.stanley import make_stanley
+from glc_torchrl.controllers.timing import TimedModule
 
 
-class OnlineLearningPolicy(TensorDictModuleBase):
+class OnlineLearningPolicy(TimedModule):
+    """The wrapped policy's call times (``times_s``) are the GLC inference times."""
+
     needs_every_step = True
 
     def __init__(self, module: TensorDictModuleBase, learner, *, online: bool = True):
-        super().__init__()
-        self.module = module
+        super().__init__(module)
         self.learner = learner
         self.online = bool(online)
-        self.in_keys = list(module.in_keys)
-        self.out_keys = list(module.out_keys)
-        self.inference_s: list[float] = []
         self.updates: list[dict] = []
-
-    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
-        t0 = time.perf_counter()
-        out = self.module(tensordict, *args, **kwargs)
-        self.inference_s.append(time.perf_counter() - t0)
-        return out
 
     def online_update(self, batch: TensorDictBase) -> None:
         if self.online:
@@ -53,7 +45,7 @@ class OnlineLearningPolicy(TensorDictModuleBase):
             vals = [u[key] for u in self.updates if math.isfinite(u[key])]
             return float(np.sqrt(np.mean(np.square(vals)))) if vals else None
 
-        infer_ms = np.asarray(self.inference_s) * 1e3
+        infer_ms = np.asarray(self.times_s) * 1e3
         return {
             "gvm": {"position_rmse_m": rms("gvm_position_rmse_m"),
                     "prior_position_rmse_m": rms("prior_position_rmse_m"),
