@@ -144,7 +144,7 @@ class GLCConfig(ControllerConfig):
     out_dim: int = 16  # M, node embedding width
     gvm_bias: bool = False  # additive bias channel in the GVM (a steering offset becomes representable)
     lr_gvm: float = 1e-3
-    lr_glc: float = 1e-4
+    lr_glc: float = 1e-5  # online; 1e-4 made the GLC unstable within a lap (max steer rate 9.6 rad/s)
     gvm_epsilon_m: float = 0.0  # the paper's gate: update the GVM only when its one-step error exceeds it
     online: bool = True  # online learning while driving (the paper: always on)
     seed: int = 0  # network initialisation

@@ -13,7 +13,7 @@ num_layers: 2
 out_dim: 16
 gvm_bias: false
 lr_gvm: 1.0e-3
-lr_glc: 1.0e-4
+lr_glc: 1.0e-5         # online rate; 1e-4 went unstable within a Kyalami lap
 gvm_epsilon_m: 0.0
 online: true
 seed: 0
