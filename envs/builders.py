@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from envs.perturbations import apply_perturbations, get_perturbation
 from envs.plants import make_plant as _make_plant_by_name
 from envs.plants.base import Plant
-from envs.track_env import TrackEnv
+from envs.track_env import TrackEnv, ensure_env_params
 from glc_torchrl.controllers import compose, make_mpc, make_pid, make_stanley
 from glc_torchrl.reference import ReferenceTrajectory, SpeedProfileConfig, build_reference
 from glc_torchrl.tracks import Track, load_track
@@ -50,8 +50,6 @@ def make_plant(cfg) -> Plant:
 
 def make_perturbed_params(vehicle: VehicleParams, perturb_name: str, batch_size: int) -> TensorDictBase:
     get_perturbation(perturb_name)  # unknown names fail before anything is built
-    from envs.track_env import ensure_env_params
-
     params = ensure_env_params(make_params(vehicle, batch_size, dtype=torch.float64))
     return apply_perturbations(params, perturb_name)
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-import torch
 from torch import Tensor, nn
 
 from glc_torchrl.models.bicycle import kinematic_bicycle_derivative
