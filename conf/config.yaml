@@ -16,7 +16,8 @@ hydra:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${controller.name}_${track.name}_${perturb.name}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${controller.name}_${track.name}_${perturb.name}_${plant.name}
+    # the vehicle too, so the cells of Table VI (one controller, three cars) do not collide
+    subdir: ${hydra.job.num}_${controller.name}_${track.name}_${perturb.name}_${vehicle.name}_${plant.name}
   job:
     chdir: false
   callbacks:

@@ -1,0 +1,6 @@
+# @package _global_
+# A cell of the paper experiment (conf/experiment/paper.yaml): controller glc, perturbation D2, tesla_model3.
+defaults:
+  - override /controller: glc
+  - override /perturb: D2
+  - override /vehicle: tesla_model3

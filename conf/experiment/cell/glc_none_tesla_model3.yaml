@@ -1,0 +1,6 @@
+# @package _global_
+# A cell of the paper experiment (conf/experiment/paper.yaml): controller glc, perturbation none, tesla_model3.
+defaults:
+  - override /controller: glc
+  - override /perturb: none
+  - override /vehicle: tesla_model3

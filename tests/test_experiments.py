@@ -1,0 +1,158 @@
+"""conf/experiment/*: the paper's evaluation matrices; the launcher options; a real sweep + report."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import OmegaConf
+
+import glc_torchrl.config  # noqa: F401  (registers the structured configs)
+from conftest import stadium_arrays
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str((ROOT / "conf").resolve())
+TRACKS = ("montreal", "sao_paulo", "barcelona", "kyalami", "yas_marina", "melbourne")
+
+# experiment -> set of (controller, perturb, vehicle) it must run on each of the six tracks
+EXPECTED = {
+    "table2": {(c, "none", "tesla_model3") for c in ("glc", "mpc", "stanley")},
+    "table4": {("glc", "none", "tesla_model3")},
+    "table5": {(c, p, "tesla_model3") for c in ("glc", "mpc", "stanley") for p in ("D1", "D2")},
+    "table6": {("glc", "none", v) for v in ("tesla_model3", "toyota_prius", "ford_mustang")},
+    "paper": {(c, p, "tesla_model3") for c in ("glc", "mpc", "stanley") for p in ("none", "D1", "D2")}
+    | {("glc", "none", "toyota_prius"), ("glc", "none", "ford_mustang")},
+}
+
+
+def _jobs(cfg) -> list[list[str]]:
+    """The job overrides the basic sweeper makes of hydra.sweeper.params."""
+    params = cfg.hydra.sweeper.params
+    overrides = OverridesParser.create().parse_overrides([f"{k}={v}" for k, v in params.items()])
+    (batch,) = BasicSweeper.split_arguments(overrides, None)
+    return batch
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_experiment_composes_and_expands(name):
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=[f"+experiment={name}"], return_hydra_config=True)
+        assert cfg.hydra.mode.name == "MULTIRUN"
+        assert cfg.run.progress is False
+        assert cfg.logger.results_json and cfg.logger.trace_csv and not cfg.logger.mcap
+        assert cfg.hydra.callbacks.report._target_ == "glc_torchrl.report.ReportCallback"
+        assert cfg.hydra.launcher._target_.endswith("JoblibLauncher")
+        assert "${hydra.job.num}" in OmegaConf.to_container(cfg.hydra.sweep, resolve=False)["subdir"]
+        jobs = _jobs(cfg)
+        assert len(jobs) == 6 * len(EXPECTED[name])
+        cells = set()
+        for job in jobs:  # each job composes, and together they are exactly the matrix
+            c = compose("config", overrides=[f"+experiment={name}", *job])
+            cells.add((c.controller.name, c.perturb.name, c.vehicle.name, c.track.name))
+    assert cells == {(*k, t) for k in EXPECTED[name] for t in TRACKS}
+
+
+def test_paper_uses_n_jobs_from_env(monkeypatch):
+    monkeypatch.setenv("GLC_N_JOBS", "3")
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=["+experiment=paper"], return_hydra_config=True)
+        assert cfg.hydra.launcher.n_jobs == 3
+
+
+def test_subdir_names_vehicle():
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=["vehicle=toyota_prius"], return_hydra_config=True)
+    subdir = OmegaConf.to_container(cfg.hydra.sweep, resolve=False)["subdir"]
+    assert "${vehicle.name}" in subdir and "${controller.name}" in subdir and "${perturb.name}" in subdir
+
+
+@pytest.mark.parametrize("launcher,module,target", [
+    ("parallel", "hydra_plugins.hydra_joblib_launcher", "JoblibLauncher"),
+    ("slurm", "hydra_plugins.hydra_submitit_launcher", "SlurmLauncher"),
+    ("ray_local", "hydra_plugins.hydra_ray_launcher", "RayLauncher"),
+])
+def test_launcher_configs_compose(launcher, module, target):
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"{module} is not installed (pip install -e '.[cluster]')")
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=["+experiment=paper", f"hydra/launcher={launcher}"], return_hydra_config=True)
+        launch = OmegaConf.to_container(cfg.hydra.launcher, resolve=True)
+    assert launch["_target_"].endswith(target)
+    if launcher == "slurm":
+        assert launch["cpus_per_task"] == 1 and launch["submitit_folder"].endswith(".submitit/%j")
+    if launcher == "ray_local":
+        assert launch["ray"]["init"]["_node_ip_address"] == "127.0.0.1" and launch["ray"]["remote"]["num_cpus"] == 1
+
+
+@pytest.fixture
+def stadium_csv(tmp_path) -> Path:
+    """A 226 m stadium as a TUMFTM CSV: a Stanley lap is about 230 steps."""
+    xy, *_ = stadium_arrays(straight_m=40.0, radius_m=23.0, ds_m=2.0)
+    path = tmp_path / "stadium.csv"
+    path.write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + "".join(f"{x:.4f},{y:.4f},5.0,5.0\n" for x, y in xy))
+    return path
+
+
+def _sweep(tmp_path, stadium_csv, launcher_args, extra=()):
+    sweep = tmp_path / "sweep"
+    env = {k: v for k, v in os.environ.items() if k != "GLC_N_JOBS"}
+    args = ["-m", *launcher_args, "controller=stanley", "track=file", f"track.path={stadium_csv}", "perturb=none,D1",
+            "run=quick", "run.max_steps=400", "logger.mcap=false", f"hydra.sweep.dir={sweep}", *extra]
+    p = subprocess.run([sys.executable, str(ROOT / "launch" / "run.py"), *args], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return sweep, p
+
+
+def test_joblib_multirun_then_report(tmp_path, stadium_csv):
+    sweep, p = _sweep(tmp_path, stadium_csv, ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"],
+                      ["+hydra.callbacks.report._target_=glc_torchrl.report.ReportCallback",
+                       "+hydra.callbacks.report.figures=false"])
+    results = sorted(sweep.glob("*/results.json"))
+    assert len(results) == 2
+    assert {json.loads(r.read_text())["perturb"] for r in results} == {"none", "D1"}
+    assert all("_tesla_model3_dynamic" in r.parent.name for r in results)  # the vehicle is in the subdir
+    assert f"report: {sweep / 'report.md'}" in p.stdout  # written by the callback at the end of the sweep
+
+    # launch/report.py over the same folder, with figures (in this process: no second interpreter start)
+    from launch.report import main as report_main
+
+    assert report_main([str(sweep), "--no-track-files"]) == 0
+    md = (sweep / "report.md").read_text()
+    by_perturb = {json.loads(r.read_text())["perturb"]: json.loads(r.read_text()) for r in results}
+    mle_none = by_perturb["none"]["metrics"]["overall"]["mle_m"]
+    mle_d1 = by_perturb["D1"]["metrics"]["overall"]["mle_m"]
+    t2 = md.split("### Table II:")[1].split("### ")[0]
+    row = next(line for line in t2.split("| RMSE (m) |")[0].splitlines() if line.startswith("| stadium |"))
+    assert f"{mle_none:.4f} (–)" in row  # ours; the paper has no stadium
+    assert "missing (0.2444)" in t2  # GLC Montreal: not in this sweep, the paper's number beside it
+    t5 = md.split("### Table V:")[1].split("### ")[0]
+    assert f"{mle_d1:.4f}" in t5
+    with open(sweep / "run_index.csv", newline="") as f:
+        index = list(csv.DictReader(f))
+    assert len(index) == 2 and {r["status"] for r in index} == {"ok"}
+    assert all("controller=stanley" in r["overrides"] for r in index)
+    pngs = sorted((sweep / "figures").glob("*.png"))
+    assert {"errors_dynamic_none_stadium.png", "map_dynamic_D1_stadium.png", "curvature_stadium.png"} <= {
+        p.name for p in pngs}
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+@pytest.mark.slow
+def test_ray_multirun(tmp_path, stadium_csv):
+    """Two jobs through the Ray launcher on a local Ray at 127.0.0.1 (~30 s: Ray starts)."""
+    if importlib.util.find_spec("ray") is None or importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
+        pytest.skip("ray / hydra-ray-launcher not installed (pip install -e '.[cluster]')")
+    sweep, _ = _sweep(tmp_path, stadium_csv, ["hydra/launcher=ray_local", "hydra.launcher.ray.init.num_cpus=2"])
+    results = sorted(sweep.glob("*/results.json"))
+    assert len(results) == 2
+    assert all(json.loads(r.read_text())["lap_completed"] for r in results)
