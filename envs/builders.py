@@ -81,44 +81,123 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
     )
 
 
-GLC_ERRORS = {"paper": "xy", "lateral": "lateral"}
+GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
 
 
-def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None = None) -> TensorDictModuleBase:
-    """GVM + GLC + online learner; pre-trained on a procedural circuit unless a checkpoint exists."""
+def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
+                        vehicle_name: str = "vehicle") -> "Path | None":
+    """Where ``controller=glc`` keeps its pre-trained GVM + GLC.
+
+    ``cfg.checkpoint``: ``auto`` (default) -> ``<cache>/checkpoints/glc_<variant>_<vehicle>_<plant>_<hash>.pt``
+    in ``$GLC_CACHE_DIR`` (else the user cache), the hash over everything the pre-training depends
+    on (network sizes, variant settings, pre-training settings, seed, the nominal vehicle
+    parameters, plant, t_s), so a changed setting never loads a stale file; ``none`` -> no file
+    (pre-train in memory every run); any other value -> that path.
+    """
+    import hashlib
+    import json
     from pathlib import Path
 
-    from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, make_glc_policy
-    from glc_torchrl.controllers.online import DitheredStanley, OnlineLearningPolicy
+    from omegaconf import OmegaConf
+
+    from glc_torchrl.tracks.download import cache_root
+
+    spec = "auto" if cfg.checkpoint is None else str(cfg.checkpoint)
+    if spec.lower() == "none":
+        return None
+    if spec.lower() != "auto":
+        return Path(spec).expanduser()
+    c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+    key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "lr_glc", "lr_gvm", "gvm_epsilon_m",
+                                                     "speed", "name")}
+    key["lr_gvm_pretrain"] = c.get("lr_gvm")
+    key["params"] = {k: [round(float(x), 12) for x in v.reshape(-1).tolist()]
+                     for k, v in sorted(nominal_params[:1].items()) if torch.is_tensor(v) and v.is_floating_point()}
+    key["plant"], key["dt_s"] = str(plant_name), float(dt_s)
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return cache_root() / "checkpoints" / f"glc_{cfg.variant}_{vehicle_name}_{plant_name}_{digest}.pt"
+
+
+def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: float, *,
+                     vehicle_name: str = "vehicle", plant_name: str | None = None):
+    """GVM + GLC + ``OnlineGLCLearner`` of ``controller=glc``, pre-trained (Sec. IV) or loaded.
+
+    Returns ``(learner, settings, info)``: ``settings`` is the resolved variant, ``info`` says
+    where the weights came from (``{"checkpoint": path or None, "source": "loaded" | "pretrained"}``).
+    Pre-training: a dithered Stanley drives a procedural circuit (never an evaluation track) at the
+    nominal parameters; the GVM then the GLC are fitted to those transitions. The checkpoint
+    (``glc_checkpoint_path``) is written when missing and loaded when present; either way the
+    online optimisers start fresh, so a run from a loaded checkpoint equals one that pre-trained.
+    A checkpoint of another architecture is a ValueError naming the differing fields.
+    """
+    import os
+
+    from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, resolve_variant
+    from glc_torchrl.controllers.online import DitheredStanley
     from glc_torchrl.models.gvm import GraphVehicleModel
     from glc_torchrl.tracks import generate_procedural_track
 
-    if cfg.error not in GLC_ERRORS:
-        raise ValueError(f"glc: unknown error {cfg.error!r}; valid: {', '.join(GLC_ERRORS)}")
+    v = resolve_variant(cfg.variant, error=cfg.error, desired=cfg.desired, lookahead_steps=cfg.lookahead_steps,
+                        rate_weight=cfg.rate_weight, gvm_bias=cfg.gvm_bias, horizon_steps=cfg.horizon_steps,
+                        gvm_frame=cfg.gvm_frame)
+    if v["error"] not in GLC_ERRORS:
+        raise ValueError(f"glc: unknown error {v['error']!r}; valid: {', '.join(GLC_ERRORS)}")
+    plant_name = plant_name or plant.name
     torch.manual_seed(int(cfg.seed))
     net = dict(hidden_dim=cfg.hidden_dim, heads=cfg.heads, num_layers=cfg.num_layers, out_dim=cfg.out_dim)
-    gvm = GraphVehicleModel(**net, bias=bool(cfg.gvm_bias))
+    gvm = GraphVehicleModel(**net, bias=bool(v["gvm_bias"]), frame=str(v["gvm_frame"]))
     glc = GraphLateralController(**net)
-    learner = OnlineGLCLearner(gvm, glc, env.dt_s, lr_gvm=cfg.lr_gvm, lr_glc=cfg.pretrain_lr_glc,
-                               gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[cfg.error])
-    ckpt = Path(cfg.checkpoint) if cfg.checkpoint else None
+    kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
+              lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
+              horizon_steps=int(v["horizon_steps"]))
+    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.lr_gvm, lr_glc=cfg.pretrain_lr_glc, **kw)
+    ckpt = glc_checkpoint_path(cfg, nominal_params, plant_name, dt_s, vehicle_name)
     if ckpt is not None and ckpt.is_file():
-        learner.load_state_dict(torch.load(ckpt, weights_only=False), load_optimizers=False)
+        try:
+            state = torch.load(ckpt, weights_only=False)
+        except Exception as e:  # a truncated or foreign file: say which
+            raise ValueError(f"glc: cannot read checkpoint {ckpt}: {e}") from None
+        try:
+            learner.load_state_dict(state, load_optimizers=False)
+        except ValueError as e:
+            raise ValueError(f"glc: checkpoint {ckpt}: {e}") from None
+        source = "loaded"
     else:
-        # Pre-training before deployment, at nominal conditions, never on an evaluation track.
         track = generate_procedural_track(int(cfg.pretrain_track_seed))
-        params = (nominal_params if nominal_params is not None else env.default_params[:1]).clone()
-        pre_env = TrackEnv(track, build_reference(track, dt_s=env.dt_s), env.plant, params[:1], dt_s=env.dt_s,
-                           start_s_m=0.0, seed=int(cfg.seed))
-        stream = pre_env.rollout(int(cfg.pretrain_steps), compose(DitheredStanley(), make_pid(dt_s=env.dt_s)),
+        params = nominal_params[:1].clone()
+        pre_env = TrackEnv(track, build_reference(track, dt_s=dt_s), plant, params, dt_s=dt_s, start_s_m=0.0,
+                           seed=int(cfg.seed))
+        stream = pre_env.rollout(int(cfg.pretrain_steps), compose(DitheredStanley(), make_pid(dt_s=dt_s)),
                                  break_when_any_done=True)
         learner.pretrain(stream, gvm_steps=int(cfg.pretrain_gvm_steps), glc_steps=int(cfg.pretrain_glc_steps))
+        source = "pretrained"
         if ckpt is not None:
             ckpt.parent.mkdir(parents=True, exist_ok=True)
-            torch.save(learner.state_dict(), ckpt)
-    for group in learner.opt_glc.param_groups:
-        group["lr"] = float(cfg.lr_glc)
-    return OnlineLearningPolicy(make_glc_policy(glc, env.dt_s), learner, online=bool(cfg.online))
+            tmp = ckpt.with_name(f".{ckpt.name}.{os.getpid()}.tmp")  # parallel jobs: atomic replace
+            torch.save(learner.state_dict(), tmp)
+            os.replace(tmp, ckpt)
+    # Online learning starts with fresh optimisers at the online rates (same for both sources).
+    learner.opt_gvm = torch.optim.Adam(gvm.parameters(), lr=float(cfg.lr_gvm))
+    learner.opt_glc = torch.optim.Adam(glc.parameters(), lr=float(cfg.lr_glc))
+    info = {"checkpoint": None if ckpt is None else str(ckpt), "source": source}
+    return learner, {"variant": cfg.variant, **v}, info
+
+
+def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None = None,
+                      vehicle_name: str = "vehicle", **_) -> TensorDictModuleBase:
+    """GVM + GLC + online learner (``make_glc_learner``) as the lateral policy of the Collector."""
+    from glc_torchrl.controllers.glc import make_glc_policy
+    from glc_torchrl.controllers.online import OnlineLearningPolicy
+
+    nominal = nominal_params if nominal_params is not None else env.default_params[:1]
+    learner, v, info = make_glc_learner(cfg, env.plant, nominal, env.dt_s, vehicle_name=vehicle_name)
+    if env.batch_size[0] > 1:  # B envs: B independent learners, each from these weights, each on its own row
+        from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy
+
+        return BatchedOnlineLearningPolicy.from_learner(learner, int(env.batch_size[0]), online=bool(cfg.online),
+                                                        settings={**v, **info})
+    policy = make_glc_policy(learner.glc, env.dt_s, desired=v["desired"], lookahead_steps=float(v["lookahead_steps"]))
+    return OnlineLearningPolicy(policy, learner, online=bool(cfg.online), settings={**v, **info})
 
 
 #: controller name -> factory(cfg_controller, env, **context) -> lateral TensorDictModule.
@@ -129,14 +208,15 @@ LATERAL_CONTROLLERS: dict[str, Callable[[Any, TrackEnv], TensorDictModuleBase]] 
 }
 
 
-def make_policy(cfg_controller, env: TrackEnv, *, nominal_params: TensorDictBase | None = None
-                ) -> TensorDictModuleBase:
+def make_policy(cfg_controller, env: TrackEnv, *, nominal_params: TensorDictBase | None = None,
+                vehicle_name: str = "vehicle") -> TensorDictModuleBase:
     """Lateral controller + PID. ``nominal_params``: the unperturbed parameters, for controllers
-    that pre-train before deployment (GLC)."""
+    that pre-train before deployment (GLC); ``vehicle_name`` names their checkpoints."""
     name = cfg_controller.name
     if name not in LATERAL_CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; valid controllers: {', '.join(sorted(LATERAL_CONTROLLERS))}")
-    lateral = LATERAL_CONTROLLERS[name](cfg_controller, env, nominal_params=nominal_params)
+    lateral = LATERAL_CONTROLLERS[name](cfg_controller, env, nominal_params=nominal_params,
+                                        vehicle_name=vehicle_name)
     sp = cfg_controller.speed
     longitudinal = make_pid(sp.kp, sp.ki, sp.kd, env.dt_s, sp.integral_limit, sp.brake_gain)
     return compose(lateral, longitudinal)

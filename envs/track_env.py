@@ -171,7 +171,9 @@ class TrackEnv(EnvBase):
         else:
             speed = torch.full((B,), float(self.initial_speed_m_s), dtype=self.dtype, device=self.device)
         state = self.plant.initial_state(pose, speed, params)
-        progress = torch.where(s0 > 0.5 * self.lap_length_m, s0 - self.lap_length_m, s0)
+        # Progress is the unwrapped arc length, from the start's s: the reference waypoints are laid
+        # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
+        progress = s0.clone()
         zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
         out, _ = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
@@ -201,7 +203,7 @@ class TrackEnv(EnvBase):
         obs, (width_left, width_right) = self._observe(new_state, params, td.get("progress_s_m"), t, steps,
                                                        steer_cmd, prev_s=prev_s)
 
-        lap_done = obs.get("progress_s_m") >= self.laps * self.lap_length_m
+        lap_done = obs.get("progress_s_m") >= self.start_s_m + self.laps * self.lap_length_m
         d = obs.get("lateral_error_m")
         half_width = torch.where(d >= 0, width_left, width_right)
         off_track = d.abs() > half_width + self.off_track_margin_m

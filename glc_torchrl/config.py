@@ -135,20 +135,30 @@ class GLCConfig(ControllerConfig):
     """GLC with the GVM learning online (paper III, IV); see glc_torchrl/controllers/glc.py."""
 
     name: str = "glc"
-    # paper: the paper's x-y error Y_d - D X_hat; lateral: only its component along the path normal
+    # a named preset of the fields below that are left null (glc_torchrl.controllers.glc.GLC_VARIANTS):
+    # paper (faithful), lateral, improved (default); an explicit field overrides the preset
+    variant: str = "improved"
+    # xy: the paper's x-y error Y_d - D X_hat; lateral: only its component along the path normal
     # (with the x-y error the GLC saturates and leaves the track here; ARCHITECTURE.md)
-    error: str = "lateral"
+    error: Optional[str] = None
+    desired: Optional[str] = None  # algorithm1 (the paper's Y_d) | lookahead (interpolated v*t_s ahead)
+    lookahead_steps: Optional[float] = None  # lookahead = lookahead_steps * v * t_s (desired=lookahead)
+    rate_weight: Optional[float] = None  # weight of the steering-rate term in the GLC loss (1/(rad/s)^2)
+    horizon_steps: Optional[int] = None  # H: the GLC loss is taken after an H-step GVM rollout (paper: 1)
     hidden_dim: int = 32
     heads: int = 2
     num_layers: int = 2
     out_dim: int = 16  # M, node embedding width
-    gvm_bias: bool = False  # additive bias channel in the GVM (a steering offset becomes representable)
+    gvm_bias: Optional[bool] = None  # additive bias channel in the GVM (a steering offset becomes representable)
+    gvm_frame: Optional[str] = None  # global (paper: Gamma on x_dot, y_dot) | body (on the car's lon/lat velocity)
     lr_gvm: float = 1e-3
     lr_glc: float = 1e-5  # online; 1e-4 made the GLC unstable within a lap (max steer rate 9.6 rad/s)
     gvm_epsilon_m: float = 0.0  # the paper's gate: update the GVM only when its one-step error exceeds it
     online: bool = True  # online learning while driving (the paper: always on)
     seed: int = 0  # network initialisation
-    checkpoint: Optional[str] = None  # load if it exists; else pre-train and save it there
+    # auto: a per-vehicle file in $GLC_CACHE_DIR/checkpoints (made on first use, then loaded);
+    # none: pre-train in memory every run; a path: load it if it exists, else pre-train and save it
+    checkpoint: Optional[str] = "auto"
     pretrain_track_seed: int = 1  # procedural circuit (never an evaluation track)
     pretrain_steps: int = 600  # transitions driven by a dithered Stanley
     pretrain_gvm_steps: int = 50

@@ -39,7 +39,7 @@ from torch import Tensor
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from glc_torchrl.models.graphs import gvm_inputs_from_td, glc_inputs_from_td
+from glc_torchrl.models.graphs import DESIRED_MODES, desired_from_td, glc_inputs_from_td, gvm_inputs_from_td
 from glc_torchrl.models.gvm import GraphVehicleModel
 
 __all__ = ["GVMLoss", "GLCLoss", "smooth_l1", "state_from_td", "wrap_angle_t"]
@@ -135,11 +135,22 @@ class GLCLoss(LossModule):
     """
 
     def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0,
-                 block_gvm_grads: bool = True, error: str = "xy"):
+                 block_gvm_grads: bool = True, error: str = "xy", desired: str = "algorithm1",
+                 lookahead_steps: float = 1.0, rate_weight: float = 0.0, horizon_steps: int = 1):
         super().__init__()
         if error not in ("xy", "lateral"):
             raise ValueError(f"GLCLoss: error must be 'xy' or 'lateral', got {error!r}")
+        if desired not in DESIRED_MODES:
+            raise ValueError(f"GLCLoss: desired must be one of {DESIRED_MODES}, got {desired!r}")
+        if not (math.isfinite(rate_weight) and rate_weight >= 0.0):
+            raise ValueError(f"GLCLoss: rate_weight must be finite and >= 0, got {rate_weight!r}")
         self.error = error
+        self.desired = desired
+        self.lookahead_steps = float(lookahead_steps)
+        self.rate_weight = float(rate_weight)
+        if int(horizon_steps) < 1:
+            raise ValueError(f"GLCLoss: horizon_steps must be >= 1, got {horizon_steps!r}")
+        self.horizon_steps = int(horizon_steps)
         self.glc = glc
         self.gvm = gvm
         self.t_s = float(t_s)
@@ -156,21 +167,27 @@ class GLCLoss(LossModule):
         td = _flat(tensordict)
         _, throttle, brake = _actions(td)
         X = state_from_td(td)
-        Y_d = td["desired"][..., :2]
-        ok = _valid(td, X, Y_d, throttle, brake, td["wheels_sd_m"])
+        desired = desired_from_td(td, self.desired, self.t_s, self.lookahead_steps)
+        Y_d = desired[..., :2]
+        ok = _valid(td, X, desired, throttle, brake, td["wheels_sd_m"])
         if not bool(ok.all()):
-            td, throttle, brake, X, Y_d = td[ok], throttle[ok], brake[ok], X[ok], Y_d[ok]
-        xc, eac = glc_inputs_from_td(td, self.t_s, spec=self.glc.spec, dtype=torch.float32)
+            td, throttle, brake, X, desired = td[ok], throttle[ok], brake[ok], X[ok], desired[ok]
+            Y_d = desired[..., :2]
+        xc, eac = glc_inputs_from_td(td, self.t_s, spec=self.glc.spec, dtype=torch.float32, desired=desired)
         delta = self.glc(xc, eac).to(X.dtype)  # [B], in [-1, 1]
         x, ea = gvm_inputs_from_td(td, delta, throttle, self.t_s, dtype=torch.float32)
-        X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, td["params"], self.t_s)
+        X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, td["params"], self.t_s, self.horizon_steps)
         e = Y_d - X_hat[..., :2]
         if self.error == "lateral":
-            psi = td["desired"][..., 2]
+            psi = desired[..., 2]
             e = (-torch.sin(psi) * e[..., 0] + torch.cos(psi) * e[..., 1]).unsqueeze(-1)
         e = e.to(torch.float32)
         n = e.shape[0]
         loss = smooth_l1(e, self.beta) if n else delta.sum().float() * 0.0
+        if self.rate_weight > 0.0 and n:
+            # steering-rate term (ours): SmoothL1 of the command's rate (rad/s) against the last command
+            rate = ((delta - td["prev_steer_cmd_rad"].to(delta.dtype)) / self.t_s).to(torch.float32)
+            loss = loss + self.rate_weight * smooth_l1(rate.unsqueeze(-1), self.beta)
         with torch.no_grad():
             out = TensorDict(
                 {

@@ -179,3 +179,29 @@ def _interp_periodic(s: torch.Tensor, values: torch.Tensor, ds: float, length: f
     i0 = torch.floor(u).long().clamp(0, n - 1)
     w = u - i0.to(u.dtype)
     return values[i0] * (1 - w) + values[(i0 + 1) % n] * w
+
+
+def interpolate_window(window: torch.Tensor, s_query_m: torch.Tensor) -> torch.Tensor:
+    """The reference point at arc length ``s_query_m`` [B], interpolated linearly in s along a
+    waypoint window [B, H, 6] (the env's ``ref_window``; s column unwrapped and increasing).
+
+    Queries before the window's first waypoint or past its last are clamped to those points. The
+    heading column is interpolated on its unwrapped difference, so a +-pi seam does not average to 0.
+    Returns [B, 6] with the window's columns.
+    """
+    s_wp = window[..., REF_S]  # [B, H]
+    H = s_wp.shape[-1]
+    idx = torch.searchsorted(s_wp.contiguous(), s_query_m.unsqueeze(-1).contiguous(), right=True)
+    i1 = idx.clamp(1, H - 1)  # [B, 1]
+    i0 = i1 - 1
+    p0 = torch.take_along_dim(window, i0.unsqueeze(-1), dim=-2).squeeze(-2)  # [B, 6]
+    p1 = torch.take_along_dim(window, i1.unsqueeze(-1), dim=-2).squeeze(-2)
+    s0, s1 = p0[..., REF_S], p1[..., REF_S]
+    w = ((s_query_m - s0) / (s1 - s0).clamp_min(1e-9)).clamp(0.0, 1.0).unsqueeze(-1)
+    d = p1 - p0
+    dh = torch.atan2(torch.sin(d[..., REF_HEADING]), torch.cos(d[..., REF_HEADING]))
+    d = torch.cat([d[..., :REF_HEADING], dh.unsqueeze(-1), d[..., REF_HEADING + 1:]], dim=-1)
+    out = p0 + w * d
+    h = out[..., REF_HEADING]
+    return torch.cat([out[..., :REF_HEADING], torch.atan2(torch.sin(h), torch.cos(h)).unsqueeze(-1),
+                      out[..., REF_HEADING + 1:]], dim=-1)

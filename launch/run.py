@@ -53,7 +53,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
     env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
     policy = TimedModule(make_policy(cfg.controller, env,
-                                     nominal_params=make_perturbed_params(vehicle, "none", 1)))
+                                     nominal_params=make_perturbed_params(vehicle, "none", 1),
+                                     vehicle_name=cfg.vehicle.name))
     learners = [m for m in policy.modules() if callable(getattr(m, "online_update", None))]
 
     from torchrl.collectors import Collector

@@ -13,6 +13,18 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """GLC checkpoints (controller.checkpoint=auto) go to a cache of this test session only."""
+    old = os.environ.get("GLC_CACHE_DIR")
+    os.environ["GLC_CACHE_DIR"] = str(tmp_path_factory.mktemp("glc_cache"))
+    yield
+    if old is None:
+        os.environ.pop("GLC_CACHE_DIR", None)
+    else:
+        os.environ["GLC_CACHE_DIR"] = old
+
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     """Small tensors on 2 shared cores: intra-op threads only add contention (ARCHITECTURE.md)."""

@@ -190,3 +190,131 @@ def test_glc_checkpoint_is_written_then_loaded(tmp_path, tracks_dir):
     assert a["metrics"]["overall"] == b["metrics"]["overall"]  # loaded, not re-trained
     with pytest.raises(ValueError, match="architecture mismatch"):
         run(_glc_cfg([f"controller.checkpoint={ckpt}", "controller.out_dim=8"]), tmp_path / "c")
+
+
+# ---------------------------------------------------------------------------------- variants
+def test_variants_resolve_and_unknowns_are_errors():
+    from glc_torchrl.controllers.glc import GLC_VARIANTS, resolve_variant
+
+    assert set(GLC_VARIANTS) >= {"paper", "improved"}
+    paper = resolve_variant("paper")
+    assert paper["error"] == "xy" and paper["desired"] == "algorithm1" and paper["horizon_steps"] == 1
+    assert paper["rate_weight"] == 0.0 and paper["gvm_bias"] is False
+    assert resolve_variant("paper", error="lateral", rate_weight=None)["error"] == "lateral"
+    assert resolve_variant("paper", rate_weight=None)["rate_weight"] == 0.0  # None keeps the preset
+    with pytest.raises(ValueError, match="unknown variant 'fancy'"):
+        resolve_variant("fancy")
+    with pytest.raises(ValueError, match="'gain' is not a variant setting"):
+        resolve_variant("paper", gain=1.0)
+    with pytest.raises(ValueError, match="desired"):
+        make_glc_policy(GraphLateralController(), 0.1, desired="far")
+
+
+def test_interpolate_window_is_exact_on_waypoints_and_linear_between():
+    from glc_torchrl.reference import REF_HEADING, REF_S, interpolate_window
+
+    s = torch.arange(5, dtype=torch.float64)
+    win = torch.zeros(2, 5, 6, dtype=torch.float64)
+    win[..., REF_S] = s + 10.0
+    win[..., 0] = 2.0 * s
+    win[0, :, REF_HEADING] = torch.tensor([3.0, 3.1, -3.1, -3.0, -2.9])  # crosses the +-pi seam
+    out = interpolate_window(win, torch.tensor([12.0, 12.25], dtype=torch.float64))
+    assert out[0, 0] == 4.0 and out[1, 0] == pytest.approx(4.5)
+    mid = interpolate_window(win[:1], torch.tensor([11.5], dtype=torch.float64))[0, REF_HEADING]
+    assert abs(abs(float(mid)) - math.pi) < 0.05  # near +-pi, not the average 0
+    before = interpolate_window(win, torch.tensor([0.0, 99.0], dtype=torch.float64))
+    assert before[0, REF_S] == 10.0 and before[1, REF_S] == 14.0  # clamped to the window
+
+
+def test_lookahead_desired_is_v_ts_ahead_and_smooth(stadium_track):
+    from glc_torchrl.models.graphs import desired_from_td
+
+    ro = _stream(stadium_track, 30).reshape(-1)
+    alg1 = desired_from_td(ro, "algorithm1")
+    look = desired_from_td(ro, "lookahead", 0.1, 1.0)
+    ahead = look[:, 5] - ro["progress_s_m"]
+    assert torch.allclose(ahead, 0.1 * ro["speed_m_s"], atol=1e-6)
+    # Algorithm 1's point is a saw-tooth in (s_d - s); the lookahead one is not
+    assert (alg1[:, 5] - ro["progress_s_m"]).diff().abs().max() > 0.3
+    assert ahead.diff().abs().max() < 0.05
+
+
+def test_rate_term_and_horizon_change_the_glc_loss(stadium_track):
+    ro = _stream(stadium_track, 20)
+    gvm, glc = _nets()
+    base = GLCLoss(glc, gvm, 0.1, error="lateral")(ro)["loss_glc"]
+    rate = GLCLoss(glc, gvm, 0.1, error="lateral", rate_weight=1.0)(ro)["loss_glc"]
+    assert float(rate.detach()) > float(base.detach())
+    multi = GLCLoss(glc, gvm, 0.1, error="lateral", desired="lookahead", lookahead_steps=3, horizon_steps=3)(ro)
+    multi["loss_glc"].backward()
+    assert all(p.grad is None for p in gvm.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in glc.parameters())
+    with pytest.raises(ValueError, match="horizon_steps"):
+        GLCLoss(glc, gvm, 0.1, horizon_steps=0)
+    with pytest.raises(ValueError, match="rate_weight"):
+        GLCLoss(glc, gvm, 0.1, rate_weight=float("nan"))
+
+
+def test_gvm_rollout_of_one_step_is_the_one_step_prediction(stadium_track):
+    from glc_torchrl.models.graphs import gvm_inputs_from_td
+    from glc_torchrl.objectives import state_from_td
+
+    td = _stream(stadium_track, 5).reshape(-1)
+    gvm, _ = _nets()
+    X = state_from_td(td)
+    x, ea = gvm_inputs_from_td(td, td["steer_cmd_rad"], td["throttle"], 0.1, dtype=torch.float32)
+    one, _ = gvm(x, ea, X, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1)
+    two, _ = gvm(x, ea, X, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1, steps=2)
+    again, _ = gvm(x, ea, one, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1)
+    assert torch.allclose(two, again, atol=1e-12)  # an untrained GVM is the prior: rollout = iterate
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_dir, monkeypatch):
+    from envs.builders import glc_checkpoint_path
+    from glc_torchrl.vehicles import make_params
+    from launch.run import run
+
+    monkeypatch.setenv("GLC_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = _glc_cfg(["controller.online=false"])
+    nominal = make_params(get_vehicle("tesla_model3"), 1, dtype=torch.float64)
+    p = glc_checkpoint_path(cfg.controller, nominal, "dynamic", 0.1, "tesla_model3")
+    assert p.parent == tmp_path / "cache" / "checkpoints" and "improved_tesla_model3_dynamic" in p.name
+    for change in (["controller.variant=paper"], ["controller.rate_weight=0.5"], ["controller.pretrain_steps=81"]):
+        assert glc_checkpoint_path(_glc_cfg(change).controller, nominal, "dynamic", 0.1, "tesla_model3") != p
+    assert glc_checkpoint_path(_glc_cfg(["controller.lr_glc=1e-3"]).controller, nominal, "dynamic", 0.1,
+                               "tesla_model3") == p  # online-only settings share the checkpoint
+    prius = make_params(get_vehicle("toyota_prius"), 1, dtype=torch.float64)
+    assert glc_checkpoint_path(cfg.controller, prius, "dynamic", 0.1, "toyota_prius") != p
+    assert glc_checkpoint_path(_glc_cfg(["controller.checkpoint=none"]).controller, nominal, "dynamic", 0.1) is None
+
+    a = run(cfg, tmp_path / "a")
+    files = list((tmp_path / "cache" / "checkpoints").glob("*.pt"))
+    assert len(files) == 1 and a["glc"]["source"] == "pretrained" and a["glc"]["checkpoint"] == str(files[0])
+    b = run(cfg, tmp_path / "b")
+    assert b["glc"]["source"] == "loaded" and a["metrics"]["overall"] == b["metrics"]["overall"]
+    files[0].write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        run(cfg, tmp_path / "c")
+
+
+def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
+    import subprocess
+    import sys
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    env = {**__import__("os").environ, "GLC_CACHE_DIR": str(tmp_path / "cache")}
+    fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
+            f"hydra.run.dir={tmp_path / 'pre'}"]
+    out = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast],
+                         capture_output=True, text=True, env=env, cwd=root, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "pretrained" in out.stdout and "toyota_prius" in out.stdout
+    ckpts = list((tmp_path / "cache" / "checkpoints").glob("glc_improved_toyota_prius_dynamic_*.pt"))
+    assert len(ckpts) == 1
+    again = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast],
+                           capture_output=True, text=True, env=env, cwd=root, timeout=240)
+    assert again.returncode == 0 and "loaded" in again.stdout
+    bad = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "controller.checkpoint=none", *fast],
+                         capture_output=True, text=True, env=env, cwd=root, timeout=240)
+    assert bad.returncode != 0 and "checkpoint=none" in bad.stderr and "Traceback" not in bad.stderr

@@ -141,3 +141,26 @@ def test_bias_variant_represents_a_steer_offset_better(stadium_track):
           f"heading {float(res[False]['heading_rmse_rad']):.4f} vs {float(res[True]['heading_rmse_rad']):.4f} rad")
     assert float(res[True]["loss_gvm"]) < 0.7 * float(res[False]["loss_gvm"])
     assert float(res[True]["heading_rmse_rad"]) < 0.5 * float(res[False]["heading_rmse_rad"])
+
+
+def test_body_frame_correction_does_not_depend_on_the_map_heading(stadium_track):
+    """frame="body": rotating the map (pose heading + position) rotates the prediction; the paper's
+    global-frame Gamma does not have that property once it differs between x and y."""
+    td = _stream(stadium_track, 20, plant="kinematic").reshape(-1)
+    steer, thr = td["steer_cmd_rad"], td["throttle"]
+    x, ea = gvm_inputs_from_td(td, steer, thr, 0.1, dtype=torch.float32)
+    X = state_from_td(td)
+    a = 0.7
+    R = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=X.dtype)
+    Xr = torch.cat([X[:, :2] @ R.T, X[:, 2:3] + a, X[:, 3:]], dim=-1)
+    for frame, invariant in (("body", True), ("global", False)):
+        torch.manual_seed(0)
+        gvm = GraphVehicleModel(bias=True, frame=frame)
+        with torch.no_grad():
+            gvm.mlp[-1].bias.copy_(torch.tensor([0.2, -0.3, 0.1, 0.0, 0.05, 0.4, 0.01, 0.0]))
+        out, _ = gvm(x, ea, X, steer, thr, td["brake"], td["params"], 0.1)
+        out_r, _ = gvm(x, ea, Xr, steer, thr, td["brake"], td["params"], 0.1)  # same graph: relative features
+        same = torch.allclose(out_r[:, :2], out[:, :2] @ R.T, atol=1e-9)
+        assert same == invariant, frame
+    with pytest.raises(ValueError, match="frame"):
+        GraphVehicleModel(frame="map")

@@ -25,7 +25,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from glc_torchrl.models.g2o import G2O, EdgeType, flatten_nodes
-from glc_torchrl.models.graphs import glc_graph_inputs, make_glc_spec
+from glc_torchrl.models.graphs import DESIRED_MODES, desired_from_td, glc_graph_inputs, make_glc_spec
 from glc_torchrl.models.gvm import GraphVehicleModel, make_mlp
 from glc_torchrl.objectives import GLCLoss, GVMLoss
 
@@ -35,15 +35,47 @@ __all__ = [
     "make_glc_policy",
     "GLC_IN_KEYS",
     "GLC_OUT_KEYS",
+    "GLC_VARIANTS",
     "OnlineGLCLearner",
+    "resolve_variant",
 ]
 
 #: env keys the GLC policy reads (ARCHITECTURE.md key contract)
 GLC_IN_KEYS = [
     "wheels_sd_m", "speed_m_s", "heading_error_rad", "prev_steer_cmd_rad", "lateral_error_m", "progress_s_m",
-    "pose", "desired", ("params", "wheelbase_m"), ("params", "track_front_m"), ("params", "track_rear_m"),
+    "pose", "desired", "ref_window", ("params", "wheelbase_m"), ("params", "track_front_m"),
+    ("params", "track_rear_m"),
 ]
 GLC_OUT_KEYS = ["steer_cmd_rad"]
+
+
+#: named presets of the GLC's open choices (``controller.variant``); see ARCHITECTURE.md
+GLC_VARIANTS: dict[str, dict[str, Any]] = {
+    # the paper as printed: x-y error to Algorithm 1's point, multiplicative Gamma only
+    "paper": dict(error="xy", desired="algorithm1", lookahead_steps=1.0, horizon_steps=1, rate_weight=0.0,
+                  gvm_bias=False, gvm_frame="global"),
+    # the paper with the error projected on the path normal (session 1's default)
+    "lateral": dict(error="lateral", desired="algorithm1", lookahead_steps=1.0, horizon_steps=1, rate_weight=0.0,
+                    gvm_bias=False, gvm_frame="global"),
+    # ours: smooth desired point H*v*t_s ahead reached by an H-step GVM rollout, steering-rate term,
+    # additive GVM bias, GVM correction in the car's frame
+    # (H = 2, weight 1e-2: chosen on track segments, see ARCHITECTURE.md)
+    "improved": dict(error="lateral", desired="lookahead", lookahead_steps=2.0, horizon_steps=2, rate_weight=1.0e-2,
+                     gvm_bias=True, gvm_frame="body"),
+}
+
+
+def resolve_variant(variant: str, **overrides: Any) -> dict[str, Any]:
+    """The settings of ``GLC_VARIANTS[variant]`` with every non-None ``overrides`` value applied."""
+    if variant not in GLC_VARIANTS:
+        raise ValueError(f"glc: unknown variant {variant!r}; valid variants: {', '.join(GLC_VARIANTS)}")
+    out = dict(GLC_VARIANTS[variant])
+    for k, v in overrides.items():
+        if k not in out:
+            raise ValueError(f"glc: {k!r} is not a variant setting; settings: {', '.join(out)}")
+        if v is not None:
+            out[k] = v
+    return out
 
 
 def hardtanh2(w: Tensor) -> Tensor:
@@ -92,28 +124,39 @@ class GraphLateralController(nn.Module):
 class _GLCPolicyModule(nn.Module):
     """Env tensors (GLC_IN_KEYS) -> steer_cmd_rad (dtype of the env, float64), without gradient."""
 
-    def __init__(self, glc: GraphLateralController, t_s: float):
+    def __init__(self, glc: GraphLateralController, t_s: float, desired: str = "algorithm1",
+                 lookahead_steps: float = 1.0):
         super().__init__()
         self.glc = glc
         self.t_s = float(t_s)
+        self.desired = desired
+        self.lookahead_steps = float(lookahead_steps)
 
     def forward(self, wheels_sd_m, speed_m_s, heading_error_rad, prev_steer_cmd_rad, lateral_error_m, progress_s_m,
-                pose, desired, wheelbase_m, track_front_m, track_rear_m) -> Tensor:
+                pose, desired, ref_window, wheelbase_m, track_front_m, track_rear_m) -> Tensor:
         with torch.no_grad():
             ref_heading = pose[..., 2] - heading_error_rad
+            y_d = desired_from_td({"desired": desired, "ref_window": ref_window, "progress_s_m": progress_s_m,
+                                   "speed_m_s": speed_m_s}, self.desired, self.t_s, self.lookahead_steps)
             x, ea = glc_graph_inputs(wheels_sd_m, speed_m_s, heading_error_rad, prev_steer_cmd_rad, lateral_error_m,
-                                     progress_s_m, ref_heading, desired, wheelbase_m, track_front_m, track_rear_m,
+                                     progress_s_m, ref_heading, y_d, wheelbase_m, track_front_m, track_rear_m,
                                      self.t_s, spec=self.glc.spec, dtype=torch.float32)
             return self.glc(x, ea).to(speed_m_s.dtype)
 
 
-def make_glc_policy(glc: GraphLateralController, t_s: float = 0.1) -> TensorDictModule:
+def make_glc_policy(glc: GraphLateralController, t_s: float = 0.1, *, desired: str = "algorithm1",
+                    lookahead_steps: float = 1.0) -> TensorDictModule:
     """The GLC as a TensorDictModule (in_keys ``GLC_IN_KEYS``, out_keys ``["steer_cmd_rad"]``).
 
     Shares ``glc``'s parameters (online updates act on the running policy at once); runs under
-    ``no_grad``; batch [B] (the env's). Compose with a PID (``controllers.compose``).
+    ``no_grad``; batch [B] (the env's). ``desired``/``lookahead_steps``: how Y_d is chosen
+    (``graphs.desired_from_td``; must match the learner's ``GLCLoss``). Compose with a PID
+    (``controllers.compose``).
     """
-    return TensorDictModule(_GLCPolicyModule(glc, t_s), in_keys=list(GLC_IN_KEYS), out_keys=list(GLC_OUT_KEYS))
+    if desired not in DESIRED_MODES:
+        raise ValueError(f"glc: unknown desired-point mode {desired!r}; valid: {', '.join(DESIRED_MODES)}")
+    return TensorDictModule(_GLCPolicyModule(glc, t_s, desired, lookahead_steps), in_keys=list(GLC_IN_KEYS),
+                            out_keys=list(GLC_OUT_KEYS))
 
 
 class OnlineGLCLearner:
@@ -126,27 +169,42 @@ class OnlineGLCLearner:
         gvm_epsilon: the paper's gate: the GVM is stepped only when the batch's one-step position
             RMSE (m) exceeds it (0 = always, the paper's runs).
         train_gvm, train_glc: set False to freeze one (losses are still computed and returned).
-        block_gvm_grads: passed to ``GLCLoss``.
+        block_gvm_grads, glc_error, desired, lookahead_steps, rate_weight, horizon_steps: passed to
+            ``GLCLoss``.
     """
 
     def __init__(self, gvm: GraphVehicleModel, glc: GraphLateralController, t_s: float = 0.1, *,
                  lr_gvm: float = 1e-3, lr_glc: float = 1e-3, gvm_epsilon: float = 0.0,
                  train_gvm: bool = True, train_glc: bool = True, block_gvm_grads: bool = True,
-                 glc_error: str = "xy"):
+                 glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
+                 rate_weight: float = 0.0, horizon_steps: int = 1):
         self.gvm, self.glc = gvm, glc
         self.t_s = float(t_s)
         self.gvm_epsilon = float(gvm_epsilon)
         self.train_gvm, self.train_glc = bool(train_gvm), bool(train_glc)
         self.gvm_loss = GVMLoss(gvm, t_s)
-        self.glc_loss = GLCLoss(glc, gvm, t_s, block_gvm_grads=block_gvm_grads, error=glc_error)
+        self.glc_loss = GLCLoss(glc, gvm, t_s, block_gvm_grads=block_gvm_grads, error=glc_error, desired=desired,
+                                lookahead_steps=lookahead_steps, rate_weight=rate_weight,
+                                horizon_steps=horizon_steps)
         self.opt_gvm = torch.optim.Adam(gvm.parameters(), lr=lr_gvm)
         self.opt_glc = torch.optim.Adam(glc.parameters(), lr=lr_glc)
         self.num_updates = 0
         self.num_gvm_steps = 0
 
+    #: ``update`` runs on the fused engine of ``controllers/batched.py`` (the same maths as the
+    #: LossModules below, to float32 rounding, about 2x faster); False (on an instance): the
+    #: LossModule path. Networks or optimiser settings the engine does not cover fall back.
+    fast = True
+
     # ------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> dict[str, Any]:
         """One online step on a transition batch ([B] or [B, T], with "next"). Returns floats."""
+        if self.fast:
+            from glc_torchrl.controllers.batched import fast_online_update
+
+            fast = fast_online_update(self, batch)
+            if fast is not None:
+                return fast
         t0 = time.perf_counter()
         out_m = self.gvm_loss(batch)
         err = float(out_m["position_rmse_m"])

@@ -26,10 +26,12 @@ class OnlineLearningPolicy(TimedModule):
 
     needs_every_step = True
 
-    def __init__(self, module: TensorDictModuleBase, learner, *, online: bool = True):
+    def __init__(self, module: TensorDictModuleBase, learner, *, online: bool = True,
+                 settings: dict | None = None):
         super().__init__(module)
         self.learner = learner
         self.online = bool(online)
+        self.settings = dict(settings or {})  # the resolved variant, reported in results.json
         self.updates: list[dict] = []
 
     def online_update(self, batch: TensorDictBase) -> None:
@@ -47,6 +49,7 @@ class OnlineLearningPolicy(TimedModule):
 
         infer_ms = np.asarray(self.times_s) * 1e3
         return {
+            "glc": dict(self.settings),
             "gvm": {"position_rmse_m": rms("gvm_position_rmse_m"),
                     "prior_position_rmse_m": rms("prior_position_rmse_m"),
                     "updates": len(self.updates),

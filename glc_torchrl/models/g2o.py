@@ -41,6 +41,15 @@ destination x edge mask), so there is no scatter, no python loop over the batch 
 data-dependent control flow; the module is pure (no in-place op on its inputs) and works under
 ``torch.func.functional_call`` + ``torch.func.vmap``. ``make_ensemble`` / ``ensemble_forward``
 run E independent copies of the weights in one call (the recipe is in their docstrings).
+
+**Fused computation.** ``G2O.forward`` runs every layer as a few large ops (``FusedG2OLayout``:
+the parameters gathered into per-layer blocks, one batched matmul over the node types, one
+incidence matmul for all attention logits, one masked softmax for all (edge type, destination)
+groups, one matmul for all messages) instead of one edge type at a time
+(``G2O.forward_reference`` / ``HeteroGATLayer.forward``, kept as the readable reference; equal to
+float rounding, tests/test_batched_glc.py). ``fused_layer_bwd`` is its backward by hand, used by
+the online learners (controllers/batched.py). Featured edge types of different widths use the
+reference path.
 """
 from __future__ import annotations
 
@@ -49,6 +58,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -62,6 +72,11 @@ __all__ = [
     "edge_key",
     "make_ensemble",
     "ensemble_forward",
+    "FusedG2OLayout",
+    "FusedLayer",
+    "fused_layer",
+    "fused_layer_fwd",
+    "fused_layer_bwd",
 ]
 
 EdgeType = tuple[str, str, str]
@@ -259,14 +274,345 @@ class G2O(nn.Module):
             layers.append(HeteroGATLayer(spec, dims, width, heads, negative_slope))
             dims = {t: width for t in spec.node_types}
         self.layers = nn.ModuleList(layers)
+        try:
+            self._fused: FusedG2OLayout | None = FusedG2OLayout(self)
+        except NotImplementedError:
+            self._fused = None  # e.g. featured edge types of different widths: per-edge-type path
+        if self._fused is not None:
+            fz = self._fused
+            self._fz_refs = [(self.get_submodule(n.rpartition(".")[0]), n.rpartition(".")[2]) for n in fz.param_names]
+            self.register_buffer("_fz_pad", fz.pad_index.clone(), persistent=False)
+            for li, c in enumerate(fz.layers):
+                for k in ("inc", "neg", "sg"):
+                    self.register_buffer(f"_fz_{k}{li}", getattr(c, k).to(torch.get_default_dtype()), persistent=False)
+                for k in ("msg_idx", "edge_k"):
+                    self.register_buffer(f"_fz_{k}{li}", getattr(c, k).clone(), persistent=False)
 
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor] | None = None
                 ) -> dict[str, Tensor]:
+        edge_attr = {} if edge_attr is None else edge_attr
+        fz = self._fused
+        if fz is None:
+            return self.forward_reference(x, edge_attr)
+        t0, nt0, _ = fz.node_info[0]
+        batch = x[t0].shape[:-2]
+        R = math.prod(batch)
+        X = fz.nodes({t: x[t].reshape(R, n, x[t].shape[-1]) for t, n, _ in fz.node_info}, 1, R)
+        Eall = fz.edges(edge_attr, 1, R)
+        ts = [getattr(m, n) for m, n in self._fz_refs]
+        flat = torch.cat([t.reshape(-1) for t in ts] + [ts[0].new_zeros(1)])
+        blocks = fz.split(flat.index_select(0, self._fz_pad).unsqueeze(0))
+        consts = [tuple(getattr(self, f"_fz_{k}{li}") for k in ("inc", "neg", "sg", "msg_idx", "edge_k"))
+                  for li in range(len(fz.layers))]
+        Z = fz.run(blocks, X, Eall, consts)  # [1, R, T, n, M]
+        return {t: Z[0, :, ti, :n].reshape(*batch, n, self.out_dim) for ti, (t, n, _) in enumerate(fz.node_info)}
+
+    def forward_reference(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor] | None = None
+                          ) -> dict[str, Tensor]:
+        """The same maths one edge type at a time (``HeteroGATLayer.forward``): the readable reference."""
         edge_attr = {} if edge_attr is None else edge_attr
         z: Mapping[str, Tensor] = x
         for layer in self.layers:
             z = layer(z, edge_attr)
         return dict(z)
+
+
+# ----------------------------------------------------------------------------------------------
+# The fused computation (what G2O.forward runs; also the batched online learners' engine)
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FusedLayer:
+    """Static structure of one layer in the fused layout (see ``FusedG2OLayout``)."""
+
+    T: int  # node types
+    n: int  # nodes per type (padded)
+    F: int  # input width (padded)
+    W: int  # output width
+    H: int
+    C: int
+    S: int  # attention slots per node type: its edge types as a source, then as a destination
+    n_e: int  # edges of all types (spec order)
+    G: int  # (edge type, destination node) softmax groups
+    D: int  # edge feature width (0: no featured edge type)
+    slope: float
+    inc: Tensor  # [n_e, T*n*S]: 1 at (source node, its slot) and at (destination node, its slot)
+    neg: Tensor  # [G, 1, n_e]: 0 on the edges of group g, _MASKED_LOGIT elsewhere
+    sg: Tensor  # [T*n, G]: 1 at the destination node of group g
+    msg_idx: Tensor  # [n_e] (source node, source slot) in the [T*n*S] table
+    edge_k: Tensor  # [n_e] index of the edge's type among the featured ones (0 if featureless)
+
+
+class FusedG2OLayout:
+    """The whole of a G2O layer as a few large ops (the maths of ``HeteroGATLayer``, reordered).
+
+    Parameters are gathered (one ``index_select`` of the flat parameter vector, entries that do not
+    exist read a constant 0) into, per layer: ``W [T, F, S*HC + W]`` -- per node type the source
+    or destination transform of each edge type it takes part in (its attention *slots*) and its
+    skip Linear; ``att [T, S, H, C]`` the matching attention vectors; ``bias [T, 1 + K, W]`` its skip
+    bias and the biases of the edge types that end in it; ``we [K_e, H, C, D]``, ``ae [K_e, H, C]``
+    the edge transforms and attention vectors of the featured edge types. Node types are padded
+    to the same node count and width with zeros (padded nodes are never read). One layer then is::
+
+        P      = X @ W                                     (one bmm over the node types)
+        a      = (P_slots * att).sum(C)                    (source / destination logits, all slots)
+        logit  = inc @ a + e . (W_e^T a_e)                 (a_src + a_dst + a_edge of every edge)
+        alpha  = softmax over each (edge type, destination) group (one masked softmax)
+        out    = sg @ alpha, then alpha @ (P_slots of the sources)   (one matmul for all messages)
+        Z      = ReLU(out + P_skip + skip bias + sum of the edge types' biases)
+
+    equal to the per-edge-type computation up to float rounding (the edge term is
+    ``e . (W_e^T a_e)`` instead of ``(W_e e) . a_e``; sums run in another order).
+    ``param_names`` are the G2O's parameter names in ``named_parameters`` order (the flat vector).
+    Raises ``NotImplementedError`` for featured edge types of different widths.
+    """
+
+    def __init__(self, g2o: "G2O"):
+        spec = g2o.spec
+        named = list(g2o.named_parameters())
+        self.param_names = [k for k, _ in named]
+        shapes = {k: tuple(p.shape) for k, p in named}
+        offsets = dict(zip(self.param_names, np.cumsum([0] + [p.numel() for _, p in named[:-1]]).tolist()))
+        self.P = int(sum(p.numel() for _, p in named))
+        zero = self.P
+
+        def index_of(name: str) -> np.ndarray:
+            shp = shapes[name]
+            return int(offsets[name]) + np.arange(int(np.prod(shp))).reshape(shp)
+
+        types = list(spec.node_types)
+        ets = list(spec.edge_types)
+        T = len(types)
+        n = max(spec.num_nodes(t) for t in types)
+        self.types, self.n = types, n
+        self.node_info = [(t, spec.num_nodes(t), spec.feature_dim(t)) for t in types]
+        feat = [et for et in ets if spec.edge_dim(et) > 0]
+        dims = {spec.edge_dim(et) for et in feat}
+        if len(dims) > 1:
+            raise NotImplementedError("featured edge types of different widths")
+        D = dims.pop() if dims else 0
+        self.D = D
+        self.edge_info = [(et, spec.num_edges(et), spec.edge_dim(et)) for et in ets]
+        self.n_e = sum(spec.num_edges(et) for et in ets)
+        blocks: list[tuple[str, tuple[int, ...], np.ndarray]] = []
+        self.layers: list[FusedLayer] = []
+        for li, layer in enumerate(g2o.layers):
+            pre = f"layers.{li}."
+            H, C, W = layer.heads, layer.channels, layer.out_dim
+            HC = H * C
+            in_dims = [shapes[pre + f"skip.{t}.weight"][1] for t in types]
+            Fm = max(in_dims)
+            slots = [[("src", et) for et in ets if et[0] == t] + [("dst", et) for et in ets if et[2] == t]
+                     for t in types]
+            S = max(1, max(len(sl) for sl in slots))
+            Wb = np.full((T, Fm, S * HC + W), zero, dtype=np.int64)
+            att = np.full((T, S, H, C), zero, dtype=np.int64)
+            bias = np.full((T, 1 + len(ets), W), zero, dtype=np.int64)
+            for ti, t in enumerate(types):
+                Ft = in_dims[ti]
+                for si, (role, et) in enumerate(slots[ti]):
+                    k = edge_key(et)
+                    Wb[ti, :Ft, si * HC:(si + 1) * HC] = index_of(pre + f"gat.{k}.lin_{role}.weight").T
+                    att[ti, si] = index_of(pre + f"gat.{k}.att_{role}").reshape(H, C)
+                Wb[ti, :Ft, S * HC:] = index_of(pre + f"skip.{t}.weight").T
+                bias[ti, 0] = index_of(pre + f"skip.{t}.bias")
+                for ki, et in enumerate(ets):
+                    if et[2] == t:
+                        bias[ti, 1 + ki] = index_of(pre + f"gat.{edge_key(et)}.bias")
+            blocks += [(f"W{li}", Wb.shape, Wb), (f"att{li}", att.shape, att), (f"bias{li}", bias.shape, bias)]
+            if feat:
+                we = np.stack([index_of(pre + f"gat.{edge_key(et)}.lin_edge.weight").reshape(H, C, D)
+                               for et in feat])
+                ae = np.stack([index_of(pre + f"gat.{edge_key(et)}.att_edge").reshape(H, C) for et in feat])
+                blocks += [(f"we{li}", we.shape, we), (f"ae{li}", ae.shape, ae)]
+            slot_of = {(ti, role, et): si for ti in range(T) for si, (role, et) in enumerate(slots[ti])}
+            pairs, groups, edge_group, edge_k = [], {}, [], []
+            for et in ets:
+                s_t, d_t = types.index(et[0]), types.index(et[2])
+                for i_s, i_d in spec.edge_types[et]:
+                    pairs.append(((s_t * n + i_s) * S + slot_of[(s_t, "src", et)],
+                                  (d_t * n + i_d) * S + slot_of[(d_t, "dst", et)]))
+                    edge_group.append(groups.setdefault((et, d_t * n + i_d), len(groups)))
+                    edge_k.append(feat.index(et) if et in feat else 0)
+            n_e, G = len(pairs), len(groups)
+            inc = torch.zeros(n_e, T * n * S, dtype=torch.float64)
+            for e, (a, b) in enumerate(pairs):
+                inc[e, a] += 1.0
+                inc[e, b] += 1.0
+            neg = torch.full((G, 1, n_e), _MASKED_LOGIT, dtype=torch.float64)
+            for e, g in enumerate(edge_group):
+                neg[g, 0, e] = 0.0
+            sg = torch.zeros(T * n, G, dtype=torch.float64)
+            for (_, node), g in groups.items():
+                sg[node, g] = 1.0
+            self.layers.append(FusedLayer(
+                T=T, n=n, F=Fm, W=W, H=H, C=C, S=S, n_e=n_e, G=G, D=D, slope=float(layer.negative_slope),
+                inc=inc, neg=neg, sg=sg, msg_idx=torch.tensor([a for a, _ in pairs]), edge_k=torch.tensor(edge_k)))
+        self.block_names = [b[0] for b in blocks]
+        self.block_shapes = [tuple(b[1]) for b in blocks]
+        self.block_sizes = [int(np.prod(b[1])) for b in blocks]
+        self.block_index = np.concatenate([b[2].reshape(-1) for b in blocks]).astype(np.int64)  # zero slot: P
+        self.pad_index = torch.from_numpy(self.block_index.copy())
+
+    def consts(self, dtype: torch.dtype = torch.float32) -> list[tuple[Tensor, ...]]:
+        """Per layer (inc, neg, sg, msg_idx, edge_k) in ``dtype``."""
+        return [(c.inc.to(dtype), c.neg.to(dtype), c.sg.to(dtype), c.msg_idx, c.edge_k) for c in self.layers]
+
+    def split(self, eng: Tensor) -> dict[str, Tensor]:
+        """Gathered parameters ``[E, sum(block sizes)]`` -> blocks ``{name: [E, *shape]}`` (views)."""
+        E = eng.shape[0]
+        return {k: part.view(E, *s) for k, s, part in
+                zip(self.block_names, self.block_shapes, eng.split(self.block_sizes, dim=1))}
+
+    def nodes(self, x: Mapping[str, Tensor], E: int, R: int) -> Tensor:
+        """``{type: [E*R, n_t, F_t]}`` -> ``[E, R, T, n, F]`` (zero padded)."""
+        L0 = self.layers[0]
+        parts = []
+        for t, nt, _ in self.node_info:
+            v = x[t]
+            pad_f, pad_n = L0.F - v.shape[-1], self.n - nt
+            parts.append(F.pad(v, (0, pad_f, 0, pad_n)) if (pad_f or pad_n) else v)
+        return torch.stack(parts, dim=1).view(E, R, L0.T, self.n, L0.F)
+
+    def edges(self, edge_attr: Mapping[EdgeType, Tensor], E: int, R: int) -> Tensor | None:
+        """Edge features of every edge type in spec order, ``[E, R, n_e, D]`` (0 on featureless types);
+        each ``[E*R, n_e_k, D]`` or a constant ``[n_e_k, D]``."""
+        if self.D == 0:
+            return None
+        parts = []
+        ref = None
+        for et, ne, d in self.edge_info:
+            if d > 0:
+                if et not in edge_attr:
+                    raise KeyError(f"edge type {et!r} needs edge features of dim {d}")
+                v = edge_attr[et]
+                ref = v
+                parts.append(v.expand(E * R, ne, d) if v.dim() == 2 else v.reshape(E * R, ne, d))
+            else:
+                parts.append(None)
+        z = {ne: ref.new_zeros(E * R, ne, self.D) for _, ne, d in self.edge_info if d == 0}
+        parts = [z[ne] if p is None else p for p, (_, ne, _) in zip(parts, self.edge_info)]
+        return torch.cat(parts, dim=1).view(E, R, self.n_e, self.D)
+
+    def run(self, blocks: Mapping[str, Tensor], X: Tensor, Eall: Tensor | None,
+            consts: Sequence[tuple[Tensor, ...]]) -> Tensor:
+        """``X [E, R, T, n, F]`` -> phi ``[E, R, T, n, M]``."""
+        for li, L in enumerate(self.layers):
+            X = fused_layer(L, consts[li], blocks[f"W{li}"], blocks[f"att{li}"], blocks[f"bias{li}"],
+                            blocks.get(f"we{li}"), blocks.get(f"ae{li}"), X, Eall)
+        return X
+
+    def run_saved(self, blocks: Mapping[str, Tensor], X: Tensor, Eall: Tensor | None,
+                  consts: Sequence[tuple[Tensor, ...]]) -> tuple[Tensor, list]:
+        """``run`` keeping what ``backward`` needs (call under no_grad)."""
+        saved = []
+        for li, L in enumerate(self.layers):
+            X, sv = fused_layer_fwd(L, consts[li], blocks[f"W{li}"], blocks[f"att{li}"], blocks[f"bias{li}"],
+                                    blocks.get(f"we{li}"), blocks.get(f"ae{li}"), X, Eall)
+            saved.append(sv)
+        return X, saved
+
+    def backward(self, blocks: Mapping[str, Tensor], Eall: Tensor | None, consts: Sequence[tuple[Tensor, ...]],
+                 saved: list, dZ: Tensor, *, need_dX: bool = False, need_params: bool = True
+                 ) -> tuple[Tensor | None, dict[str, Tensor]]:
+        """By-hand backward of ``run_saved``: ``(dX or None, {block name: gradient})`` (the bias
+        blocks' gradient has one slot, broadcast over the slots)."""
+        grads: dict[str, Tensor] = {}
+        for li in reversed(range(len(self.layers))):
+            dZ, g = fused_layer_bwd(self.layers[li], consts[li], blocks[f"W{li}"], blocks.get(f"we{li}"),
+                                    blocks.get(f"ae{li}"), Eall, saved[li], dZ, need_dX=need_dX or li > 0,
+                                    need_params=need_params)
+            grads.update({f"{k}{li}": v for k, v in g.items()})
+        return dZ, grads
+
+
+def fused_layer(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: Tensor, bias: Tensor,
+                we: Tensor | None, ae: Tensor | None, X: Tensor, Eall: Tensor | None) -> Tensor:
+    """One G2O layer on ``X [E, R, T, n, F]`` with blocks ``[E, ...]`` (``FusedG2OLayout``)."""
+    return fused_layer_fwd(L, consts, Wb, att, bias, we, ae, X, Eall)[0]
+
+
+def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: Tensor, bias: Tensor,
+                    we: Tensor | None, ae: Tensor | None, X: Tensor, Eall: Tensor | None
+                    ) -> tuple[Tensor, tuple]:
+    """``fused_layer`` and what ``fused_layer_bwd`` needs (the same ops, so the same numbers)."""
+    inc, neg, sg, msg_idx, edge_k = consts
+    E, R = X.shape[0], X.shape[1]
+    T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
+    HC, SH = H * C, S * H * C
+    if R == 1:
+        P = torch.bmm(X.reshape(E * T, n, L.F), Wb.reshape(E * T, L.F, SH + W)).view(E, 1, T, n, SH + W)
+    else:
+        P = torch.einsum("ertnf,etfc->ertnc", X, Wb)
+    PS = P[..., :SH].reshape(E, R, T * n * S, HC)
+    PS7 = PS.view(E, R, T, n, S, H, C)
+    att7 = att.view(E, 1, T, 1, S, H, C)
+    a = (PS7 * att7).sum(-1).view(E, R, T * n * S, H)
+    logit = torch.matmul(inc, a)  # [E, R, n_e, H]
+    if we is not None:
+        w = (we * ae.unsqueeze(-1)).sum(-2).index_select(1, edge_k)  # [E, n_e, H, D]
+        if L.D == 1:
+            logit = logit + Eall * w.view(E, 1, L.n_e, H)
+        else:
+            logit = logit + (Eall.unsqueeze(-2) * w.unsqueeze(1)).sum(-1)
+    l2 = F.leaky_relu(logit, L.slope)
+    # softmax over the edges (last dim, the fast one) of each (edge type, destination) group
+    alpha = torch.softmax(l2.transpose(-1, -2).unsqueeze(-3) + neg, dim=-1)  # [E, R, G, H, n_e]
+    anp = torch.matmul(sg, alpha.reshape(E, R, L.G, H * L.n_e)).view(E, R, T * n, H, L.n_e).transpose(2, 3)
+    msgp = PS.index_select(2, msg_idx).view(E, R, L.n_e, H, C).permute(0, 1, 3, 2, 4)
+    out = torch.matmul(anp, msgp)  # [E, R, H, T*n, C]
+    out = out.permute(0, 1, 3, 2, 4).reshape(E, R, T, n, W)
+    Z = torch.relu(out + P[..., SH:] + bias.sum(2).view(E, 1, T, 1, W))
+    return Z, (X, PS7, att7, logit, alpha, anp, msgp, Z)
+
+
+def fused_layer_bwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, we: Tensor | None, ae: Tensor | None,
+                    Eall: Tensor | None, saved: tuple, dZ: Tensor, *, need_dX: bool, need_params: bool = True
+                    ) -> tuple[Tensor | None, dict[str, Tensor]]:
+    """Backward of ``fused_layer_fwd`` by hand (no autograd graph): ``(dX, {W, att, bias, we, ae})``
+    for ``dZ``; ``need_params=False`` gives only dX."""
+    inc, neg, sg, msg_idx, edge_k = consts
+    X, PS7, att7, l1, alpha, anp, msgp, Z = saved
+    E, R = X.shape[0], X.shape[1]
+    T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
+    HC, SH, N, n_e = H * C, S * H * C, L.T * L.n, L.n_e
+    dpre = torch.ops.aten.threshold_backward(dZ, Z, 0)  # ReLU (autograd's own kernels below)
+    dout = dpre.reshape(E, R, N, H, C).permute(0, 1, 3, 2, 4)  # [E, R, H, N, C]
+    d_an = torch.matmul(dout, msgp.transpose(-1, -2))  # [E, R, H, N, n_e]
+    d_msg = torch.matmul(anp.transpose(-1, -2), dout)  # [E, R, H, n_e, C]
+    d_alpha = torch.matmul(sg.t(), d_an.transpose(2, 3).reshape(E, R, N, H * n_e)).view(E, R, L.G, H, n_e)
+    d_l2 = torch.ops.aten._softmax_backward_data(d_alpha, alpha, -1, alpha.dtype).sum(2)  # over the groups
+    d_l1 = torch.ops.aten.leaky_relu_backward(d_l2.transpose(-1, -2), l1, L.slope, False)
+    da = torch.matmul(inc.t(), d_l1).view(E, R, T, n, S, H, 1)
+    d_PS = (da * att7).reshape(E, R, T * n * S, HC)
+    d_PS = d_PS.index_add(2, msg_idx, d_msg.permute(0, 1, 3, 2, 4).reshape(E, R, n_e, HC))
+    dP = torch.cat([d_PS.view(E, R, T, n, SH), dpre], dim=-1)  # [E, R, T, n, COLS]
+    grads: dict[str, Tensor] = {}
+    if need_params:
+        if R == 1:
+            grads["W"] = torch.bmm(X.reshape(E * T, n, L.F).transpose(1, 2), dP.reshape(E * T, n, SH + W)
+                                   ).view(E, T, L.F, SH + W)
+        else:
+            grads["W"] = torch.einsum("ertnf,ertnc->etfc", X, dP)
+        grads["att"] = (da * PS7).sum((1, 3))  # [E, T, S, H, C]
+        grads["bias"] = dpre.sum((1, 3)).unsqueeze(2)  # [E, T, 1, W]: every bias slot's (the caller expands)
+        if we is not None:
+            if L.D == 1:
+                d_w = (d_l1 * Eall).sum(1).unsqueeze(-1)  # [E, n_e, H, 1]
+            else:
+                d_w = torch.einsum("erkh,erkd->ekhd", d_l1, Eall)
+            d_w = d_w.new_zeros(E, we.shape[1], H, L.D).index_add_(1, edge_k, d_w)  # [E, Ke, H, D]
+            grads["we"] = d_w.unsqueeze(-2) * ae.unsqueeze(-1)  # [E, Ke, H, C, D]
+            grads["ae"] = (d_w.unsqueeze(-2) * we).sum(-1)  # [E, Ke, H, C]
+    dX = None
+    if need_dX:
+        if R == 1:
+            dX = torch.bmm(dP.reshape(E * T, n, SH + W), Wb.reshape(E * T, L.F, SH + W).transpose(1, 2)
+                           ).view(E, 1, T, n, L.F)
+        else:
+            dX = torch.einsum("ertnc,etfc->ertnf", dP, Wb)
+    return dX, grads
 
 
 def flatten_nodes(phi: Mapping[str, Tensor], order: Sequence[str]) -> Tensor:

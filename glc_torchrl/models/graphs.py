@@ -60,6 +60,8 @@ from glc_torchrl.models.g2o import EdgeType, HeteroGraphSpec
 
 __all__ = [
     "WHEELS",
+    "DESIRED_MODES",
+    "desired_from_td",
     "WHEEL_WHEEL_PAIRS",
     "GVM_WHEEL_EDGE",
     "GVM_ACT_WHEEL_EDGE",
@@ -239,11 +241,37 @@ def gvm_inputs_from_td(td: Mapping, steer_rad: Tensor, throttle: Tensor, t_s: fl
                             _params(td, "track_rear_m"), t_s, dtype=dtype)
 
 
+#: how the desired point Y_d is chosen (``desired_from_td``)
+DESIRED_MODES = ("algorithm1", "lookahead")
+
+
+def desired_from_td(td: Mapping, mode: str = "algorithm1", t_s: float = 0.1, lookahead_steps: float = 1.0) -> Tensor:
+    """Y_d [B, 6] (x, y, heading, v, kappa, s).
+
+    ``"algorithm1"``: the env's ``desired`` (the paper's Algorithm 1: the first waypoint past s; it
+    lies 0 to v t_s ahead and jumps back by one waypoint spacing whenever one is passed, so the
+    GLC's desired nodes see a saw-tooth in ``s_w - s``). ``"lookahead"`` (ours): the reference
+    interpolated on ``ref_window`` exactly ``lookahead_steps * v * t_s`` ahead of the current s,
+    consistent with where the car is after ``lookahead_steps`` steps, and smooth in time.
+    """
+    if mode == "algorithm1":
+        return td["desired"]
+    if mode == "lookahead":
+        from glc_torchrl.reference import interpolate_window
+
+        s_q = td["progress_s_m"] + float(lookahead_steps) * float(t_s) * td["speed_m_s"].clamp_min(0.0)
+        return interpolate_window(td["ref_window"], s_q)
+    raise ValueError(f"unknown desired-point mode {mode!r}; valid: {', '.join(DESIRED_MODES)}")
+
+
 def glc_inputs_from_td(td: Mapping, t_s: float | Tensor, *, spec: HeteroGraphSpec = GLC_SPEC,
-                       dtype: torch.dtype | None = None) -> tuple[dict[str, Tensor], dict[EdgeType, Tensor]]:
-    """``glc_graph_inputs`` from the env TensorDict; the reference heading is ``pose[:, 2] - heading_error``."""
+                       dtype: torch.dtype | None = None, desired: Tensor | None = None
+                       ) -> tuple[dict[str, Tensor], dict[EdgeType, Tensor]]:
+    """``glc_graph_inputs`` from the env TensorDict; the reference heading is ``pose[:, 2] - heading_error``.
+    ``desired``: Y_d [B, 6] (default: the env's Algorithm-1 ``desired``)."""
     he = td["heading_error_rad"]
     ref_heading = td["pose"][..., 2] - he
+    desired = td["desired"] if desired is None else desired
     return glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], he, td["prev_steer_cmd_rad"], td["lateral_error_m"],
-                            td["progress_s_m"], ref_heading, td["desired"], _params(td, "wheelbase_m"),
+                            td["progress_s_m"], ref_heading, desired, _params(td, "wheelbase_m"),
                             _params(td, "track_front_m"), _params(td, "track_rear_m"), t_s, spec=spec, dtype=dtype)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+import torch
 from torch import Tensor, nn
 
 from glc_torchrl.models.bicycle import kinematic_bicycle_derivative
@@ -63,15 +64,20 @@ class GraphVehicleModel(nn.Module):
         hidden_dim, heads, num_layers, out_dim: G2O_m (``out_dim`` = the paper's M_m).
         mlp_hidden, mlp_layers: MLP_m hidden width and number of hidden layers.
         bias: the additive bias channel (see module doc).
+        frame: ``"global"`` (the paper: Gamma scales x_dot, y_dot as printed) or ``"body"`` (ours:
+            Gamma and b act on the longitudinal / lateral velocity; see ``_apply``).
     """
 
     def __init__(self, hidden_dim: int = 32, heads: int = 2, num_layers: int = 2, out_dim: int = 16,
-                 mlp_hidden: int = 64, mlp_layers: int = 2, bias: bool = False):
+                 mlp_hidden: int = 64, mlp_layers: int = 2, bias: bool = False, frame: str = "global"):
         super().__init__()
+        if frame not in ("global", "body"):
+            raise ValueError(f"GVM frame must be 'global' or 'body', got {frame!r}")
         self.config = dict(kind="gvm", hidden_dim=int(hidden_dim), heads=int(heads), num_layers=int(num_layers),
                            out_dim=int(out_dim), mlp_hidden=int(mlp_hidden), mlp_layers=int(mlp_layers),
-                           bias=bool(bias))
+                           bias=bool(bias), frame=frame)
         self.bias = bool(bias)
+        self.frame = frame
         self.g2o = G2O(GVM_SPEC, hidden_dim, heads, num_layers, out_dim)
         n_nodes = GVM_SPEC.total_nodes  # 6
         self.mlp = make_mlp(n_nodes * out_dim, mlp_hidden, mlp_layers, 8 if self.bias else 4, zero_last=True)
@@ -90,20 +96,45 @@ class GraphVehicleModel(nn.Module):
 
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor], state: Tensor,
                 steer_rad: Tensor, throttle: Tensor, brake: Tensor | None, params: Mapping[str, Any],
-                t_s: float) -> tuple[Tensor, Tensor]:
-        """One-step prediction.
+                t_s: float, steps: int = 1) -> tuple[Tensor, Tensor]:
+        """One-step prediction (``steps`` > 1: an open-loop rollout, see below).
 
         ``x, edge_attr``: G_m features (``gvm_inputs_from_td`` / ``gvm_graph_inputs``) built with the
         SAME steer and throttle; ``state`` [B, 4] = (x, y, theta, v) at step k; ``params`` a mapping
-        with ``BICYCLE_PARAM_KEYS``. Returns ``(X_hat_{k+1} [B, 4] in state's dtype, Gamma [B, 4])``.
+        with ``BICYCLE_PARAM_KEYS``. Returns ``(X_hat_{k+steps} [B, 4] in state's dtype, Gamma [B, 4])``.
+
+        ``steps`` > 1 (ours, the GLC's multi-step loss): Euler steps with the actuators held and the
+        correction (Gamma, b) of step k held, so only the bicycle prior is re-evaluated along the
+        rollout (the graph features of predicted states would need the track geometry).
         """
         gamma, b = self.correction(x, edge_attr)
-        f = kinematic_bicycle_derivative(state, steer_rad.to(state.dtype), throttle.to(state.dtype), params,
-                                         None if brake is None else brake.to(state.dtype))
-        chi_dot = gamma.to(state.dtype) * f
+        steer = steer_rad.to(state.dtype)
+        thr = throttle.to(state.dtype)
+        brk = None if brake is None else brake.to(state.dtype)
+        g = gamma.to(state.dtype)
+        bb = None if b is None else b.to(state.dtype)
+        X = state
+        for _ in range(int(steps)):
+            chi_dot = self._apply(g, bb, kinematic_bicycle_derivative(X, steer, thr, params, brk), X[..., 2])
+            X = X + chi_dot * t_s
+        return X, gamma
+
+    def _apply(self, g: Tensor, b: Tensor | None, f: Tensor, theta: Tensor) -> Tensor:
+        """chi_dot from Gamma, b and the prior's f. ``frame="global"`` (the paper): element-wise on
+        (x_dot, y_dot, theta_dot, v_dot). ``"body"`` (ours): the first two entries of Gamma and b act
+        on the velocity's components along and across the car's heading, then rotate back to x, y,
+        so a learnt correction does not depend on which way the car points on the map."""
+        if self.frame == "global":
+            chi = g * f
+            return chi if b is None else chi + b
+        c, s = torch.cos(theta), torch.sin(theta)
+        lon = c * f[..., 0] + s * f[..., 1]
+        lat = -s * f[..., 0] + c * f[..., 1]
+        rest = g[..., 2:] * f[..., 2:]
+        lon, lat = g[..., 0] * lon, g[..., 1] * lat
         if b is not None:
-            chi_dot = chi_dot + b.to(state.dtype)
-        return state + chi_dot * t_s, gamma
+            lon, lat, rest = lon + b[..., 0], lat + b[..., 1], rest + b[..., 2:]
+        return torch.cat([torch.stack([c * lon - s * lat, s * lon + c * lat], dim=-1), rest], dim=-1)
 
     @staticmethod
     def prior(state: Tensor, steer_rad: Tensor, throttle: Tensor, brake: Tensor | None, params: Mapping[str, Any],
