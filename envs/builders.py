@@ -48,8 +48,13 @@ def make_plant(cfg) -> Plant:
     return _make_plant_by_name(cfg.name, **kwargs)
 
 
-def make_perturbed_params(vehicle: VehicleParams, perturb_name: str, batch_size: int) -> TensorDictBase:
-    get_perturbation(perturb_name)  # unknown names fail before anything is built
+def make_perturbed_params(vehicle: VehicleParams, perturb_name, batch_size: int) -> TensorDictBase:
+    """[B] parameters of ``vehicle`` with ``perturb_name`` applied: one name for every row, or a
+    sequence of B names (one condition per row)."""
+    for name in ([perturb_name] if isinstance(perturb_name, str) else list(perturb_name)):
+        get_perturbation(name)  # unknown names fail before anything is built
+    if not isinstance(perturb_name, str):
+        perturb_name = [str(n) for n in perturb_name]
     params = ensure_env_params(make_params(vehicle, batch_size, dtype=torch.float64))
     return apply_perturbations(params, perturb_name)
 

@@ -8,7 +8,7 @@ so that a misspelt key is an error at composition time, not a silent default. Ex
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
@@ -103,6 +103,9 @@ class RunConfig:
     seed: int = 0
     max_steps: Optional[int] = None  # None: three reference lap times
     batch_size: int = 1  # envs in the batch (identical conditions unless a sweep says otherwise)
+    # batched mode: one env row per perturbation name (e.g. [none, D1, D2]), each row a cell with its
+    # own results in rows/<i>_<name>/ (controllers with online learners keep one learner per row)
+    row_perturbs: Optional[List[str]] = None
     # Collector frames per env per iteration: more amortises the Collector's per-iteration cost;
     # online learners that update after every step set 1.
     steps_per_batch: int = 20

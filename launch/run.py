@@ -50,7 +50,14 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     reference = make_reference(track, cfg.reference, cfg.env.dt_s)
     vehicle = make_vehicle(cfg.vehicle)
     plant = make_plant(cfg.plant)
-    params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
+    row_perturbs = list(cfg.run.row_perturbs or [])
+    if row_perturbs:  # batched mode: one cell per env row, all in this process
+        if int(cfg.run.batch_size) not in (1, len(row_perturbs)):
+            raise ValueError(f"run.row_perturbs has {len(row_perturbs)} names but run.batch_size is "
+                             f"{cfg.run.batch_size}; leave batch_size at 1 (or equal)")
+        params = make_perturbed_params(vehicle, row_perturbs, len(row_perturbs))
+    else:
+        params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
     env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
     policy = TimedModule(make_policy(cfg.controller, env,
                                      nominal_params=make_perturbed_params(vehicle, "none", 1),
@@ -93,6 +100,10 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     _merge_run_stats(results, policy)
     if B > 1:
         results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(B)]
+    if row_perturbs:
+        results = _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupted, reference, results,
+                                   row_perturbs)
+        return results
     if cfg.logger.trace_csv:
         write_trace_csv(out / "trace.csv", trace)
     if cfg.logger.results_json:
@@ -210,6 +221,37 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
     }
 
 
+def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupted, reference, results, names) -> dict:
+    """Batched mode: row i is the cell (controller, track, ``names[i]``, vehicle, plant); its
+    results.json and trace.csv go to ``rows/<i>_<name>/`` as a one-job-per-cell run would write them
+    (per-row learner statistics where the policy reports them under ``gvm.rows``). The job's
+    results.json is not written (the report reads the rows); ``batch_index.json`` lists them."""
+    import json
+
+    index, cells = [], []
+    for i, name in enumerate(names):
+        trace = recorder.trace(row=i)
+        cell = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+        cell["perturb"] = str(name)
+        _merge_run_stats(cell, policy)
+        rows = (cell.get("gvm") or {}).get("rows")
+        if isinstance(rows, list) and len(rows) == len(names):
+            cell["gvm"] = {**{k: v for k, v in cell["gvm"].items() if k != "rows"}, **rows[i]}
+        cell["batched"] = {"row": i, "rows": len(names), "job_wall_s": wall_s}
+        row_dir = out / "rows" / f"{i}_{name}"
+        row_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.logger.trace_csv:
+            write_trace_csv(row_dir / "trace.csv", trace)
+        write_results_json(row_dir / "results.json", cell)
+        cells.append(cell)
+        index.append({"row": i, "perturb": str(name), "dir": str(row_dir.relative_to(out)),
+                      "terminated_reason": cell["terminated_reason"]})
+    (out / "batch_index.json").write_text(json.dumps({"rows": index, "wall_s": wall_s}, indent=2))
+    results["rows"] = index
+    results["cells"] = cells
+    return results
+
+
 def _merge_run_stats(results: dict, policy) -> None:
     """Adds what controllers report about the run: any submodule of the policy with an optional
     ``run_stats() -> dict`` (e.g. the MPC: ``{"mpc": {...}, "timing": {"mpc_solve_ms_p50", ...}}``).
@@ -297,7 +339,8 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {e}", file=sys.stderr)
         print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
         raise SystemExit(2) from None
-    print_summary(res)
+    for cell in res.get("cells") or [res]:
+        print_summary(cell)
     print(f"outputs: {out_dir}")
     rmse = res["metrics"]["overall"]["rmse_m"]
     return float("inf") if rmse is None else float(rmse)

@@ -156,3 +156,18 @@ def test_ray_multirun(tmp_path, stadium_csv):
     results = sorted(sweep.glob("*/results.json"))
     assert len(results) == 2
     assert all(json.loads(r.read_text())["lap_completed"] for r in results)
+
+
+def test_paper_batched_covers_the_same_cells_as_paper():
+    """experiment=paper_batched: 30 jobs whose rows (run.row_perturbs) are the 66 cells of paper."""
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=["+experiment=paper_batched"], return_hydra_config=True)
+        assert cfg.hydra.mode.name == "MULTIRUN"
+        jobs = _jobs(cfg)
+        assert len(jobs) == 30
+        cells = set()
+        for job in jobs:
+            c = compose("config", overrides=["+experiment=paper_batched", *job])
+            assert c.run.row_perturbs, job
+            cells |= {(c.controller.name, p, c.vehicle.name, c.track.name) for p in c.run.row_perturbs}
+    assert cells == {(*k, t) for k in EXPECTED["paper"] for t in TRACKS}

@@ -162,3 +162,31 @@ def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
     assert len(pd.read_csv(out / "trace.csv")) == res["steps"]
     with open(out / "run.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
+
+
+@pytest.mark.parametrize("controller", ["stanley", "glc"])
+def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controller):
+    """run.row_perturbs=[none,D1,D2]: three cells in one process, each equal to its own run; the
+    report reads the rows as cells."""
+    from glc_torchrl.report import collect_records
+    from launch.run import run
+
+    fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3",
+            "controller.pretrain_glc_steps=5"] if controller == "glc" else []
+    base = [f"controller={controller}", "track=kyalami", "run.max_steps=60", "run.progress=false", *fast]
+    res = run(_cfg([*base, "run.row_perturbs=[none,D1,D2]"]), tmp_path / "batched")
+    assert [r["perturb"] for r in res["rows"]] == ["none", "D1", "D2"]
+    assert not (tmp_path / "batched" / "results.json").exists()
+    for i, p in enumerate(["none", "D1", "D2"]):
+        cell = json.loads((tmp_path / "batched" / "rows" / f"{i}_{p}" / "results.json").read_text())
+        single = run(_cfg([*base, f"perturb={p}", "logger=results_only"]), tmp_path / p)
+        assert cell["perturb"] == p and cell["steps"] == single["steps"]
+        assert cell["metrics"]["overall"] == single["metrics"]["overall"], p
+        assert cell["metrics"]["max_steer_rate_rad_s"] == single["metrics"]["max_steer_rate_rad_s"]
+        if controller == "glc":
+            assert cell["gvm"]["position_rmse_m"] == pytest.approx(single["gvm"]["position_rmse_m"], rel=1e-9)
+    recs = [r for r in collect_records(tmp_path / "batched")]
+    assert sorted(r["perturb"] for r in recs if r["status"] != "failed") == ["D1", "D2", "none"]
+    assert all(r["status"] != "failed" for r in recs)
+    with pytest.raises(ValueError, match="row_perturbs"):
+        run(_cfg([*base, "run.row_perturbs=[none,D1]", "run.batch_size=3"]), tmp_path / "bad")
