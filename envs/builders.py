@@ -87,6 +87,8 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
 
 
 GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
+#: the controller.* fields a GLC variant presets (null = the variant's value)
+VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame")
 
 
 def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
@@ -112,9 +114,13 @@ def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt
         return None
     if spec.lower() != "auto":
         return Path(spec).expanduser()
+    from glc_torchrl.controllers.glc import resolve_variant
+
     c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
     key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "lr_glc", "lr_gvm", "gvm_epsilon_m",
-                                                     "speed", "name")}
+                                                     "speed", "name", *VARIANT_FIELDS)}
+    # the RESOLVED variant settings: a changed preset (GLC_VARIANTS) must not load an old file
+    key["resolved"] = resolve_variant(c["variant"], **{k: c.get(k) for k in VARIANT_FIELDS})
     key["lr_gvm_pretrain"] = c.get("lr_gvm")
     key["params"] = {k: [round(float(x), 12) for x in v.reshape(-1).tolist()]
                      for k, v in sorted(nominal_params[:1].items()) if torch.is_tensor(v) and v.is_floating_point()}
@@ -142,9 +148,8 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     from glc_torchrl.models.gvm import GraphVehicleModel
     from glc_torchrl.tracks import generate_procedural_track
 
-    v = resolve_variant(cfg.variant, error=cfg.error, desired=cfg.desired, lookahead_steps=cfg.lookahead_steps,
-                        rate_weight=cfg.rate_weight, gvm_bias=cfg.gvm_bias, horizon_steps=cfg.horizon_steps,
-                        gvm_frame=cfg.gvm_frame)
+    v = resolve_variant(cfg.variant, **{k: cfg[k] if isinstance(cfg, dict) else getattr(cfg, k)
+                                         for k in VARIANT_FIELDS})
     if v["error"] not in GLC_ERRORS:
         raise ValueError(f"glc: unknown error {v['error']!r}; valid: {', '.join(GLC_ERRORS)}")
     plant_name = plant_name or plant.name

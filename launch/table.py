@@ -10,8 +10,9 @@ import json
 import sys
 from pathlib import Path
 
-COLUMNS = ("plant", "track", "perturb", "controller", "lap", "steps", "MLE m", "RMSE m", "RMSE straight m",
-           "RMSE turn m", "mean d 2nd half m", "max steer rate rad/s", "lap time s", "policy p50 ms")
+COLUMNS = ("plant", "track", "perturb", "controller", "variant", "lap", "steps", "MLE m", "RMSE m", "RMSE straight m",
+           "RMSE turn m", "mean d 2nd half m", "max steer rate rad/s", "lap time s", "policy p50 ms",
+           "GVM RMSE m", "prior RMSE m")
 
 
 def _f(v, nd=4):
@@ -22,13 +23,16 @@ def rows(folder: Path) -> list[list[str]]:
     out = []
     for path in sorted(folder.rglob("results.json")):
         r = json.loads(path.read_text())
+        if "metrics" not in r:
+            continue
         m = r["metrics"]
         out.append([
-            r["plant"], r["track"], r["perturb"], r["controller"],
+            r["plant"], r["track"], r["perturb"], r["controller"], (r.get("glc") or {}).get("variant", "-"),
             "yes" if r["lap_completed"] else r["terminated_reason"], str(r["steps"]),
             _f(m["overall"]["mle_m"]), _f(m["overall"]["rmse_m"]), _f(m["straight"]["rmse_m"]),
             _f(m["turn"]["rmse_m"]), _f(m.get("mean_signed_lateral_error_second_half_m")),
             _f(m["max_steer_rate_rad_s"]), _f(m["lap_time_s"], 1), _f(r["timing"]["policy_ms_p50"], 3),
+            _f((r.get("gvm") or {}).get("position_rmse_m"), 5), _f((r.get("gvm") or {}).get("prior_position_rmse_m"), 5),
         ])
     return out
 

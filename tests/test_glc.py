@@ -318,3 +318,19 @@ def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
     bad = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "controller.checkpoint=none", *fast],
                          capture_output=True, text=True, env=env, cwd=root, timeout=240)
     assert bad.returncode != 0 and "checkpoint=none" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_checkpoint_path_follows_the_resolved_variant(monkeypatch, tracks_dir):
+    """Editing a preset in GLC_VARIANTS changes the auto checkpoint (a stale file is never loaded)."""
+    from envs.builders import glc_checkpoint_path
+    from glc_torchrl.controllers import glc as glc_mod
+    from glc_torchrl.vehicles import make_params
+
+    nominal = make_params(get_vehicle("tesla_model3"), 1, dtype=torch.float64)
+    cfg = _glc_cfg([]).controller
+    before = glc_checkpoint_path(cfg, nominal, "dynamic", 0.1, "tesla_model3")
+    monkeypatch.setitem(glc_mod.GLC_VARIANTS, "improved", {**glc_mod.GLC_VARIANTS["improved"], "rate_weight": 0.5})
+    assert glc_checkpoint_path(cfg, nominal, "dynamic", 0.1, "tesla_model3") != before
+    explicit = _glc_cfg(["controller.rate_weight=0.5"]).controller  # the same resolved settings
+    assert glc_checkpoint_path(explicit, nominal, "dynamic", 0.1, "tesla_model3") == \
+        glc_checkpoint_path(cfg, nominal, "dynamic", 0.1, "tesla_model3")
