@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 TRACKS ?= $(abspath ../shared/tracks)
 export GLC_TRACKS_DIR ?= $(TRACKS)
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all bench paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -31,6 +31,11 @@ test-all: setup
 
 bench: setup
 	$(BIN)/python benchmarks/bench_plants.py
+	$(BIN)/python benchmarks/bench_glc.py
+
+# The paper's evaluation (66 cells, batched mode) and its report in outputs/experiments/paper_batched/.
+paper: setup
+	$(BIN)/python launch/run.py +experiment=paper_batched
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
