@@ -670,7 +670,10 @@ def collect_records(folder: str | os.PathLike, *, skip: Iterable[str | os.PathLi
             res = json.loads(path.read_text())
         except (OSError, ValueError):
             res = None
-        overrides = _read_yaml(job / ".hydra" / "overrides.yaml") if (job / ".hydra" / "overrides.yaml").is_file() else None
+        hydra_dir = job / ".hydra"
+        if job.parent.name == "rows" and not hydra_dir.is_dir():  # a batched job's row: the job's overrides
+            hydra_dir = job.parent.parent / ".hydra"
+        overrides = _read_yaml(hydra_dir / "overrides.yaml") if (hydra_dir / "overrides.yaml").is_file() else None
         if not isinstance(res, dict) or "metrics" not in res:
             cfg = _read_yaml(job / ".hydra" / "config.yaml")
             if isinstance(cfg, dict):
