@@ -148,8 +148,9 @@ def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
 
     out = tmp_path / "out"
     env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    # commonroad_mb: a lap takes over a minute, so the interrupt lands mid-lap on a fast machine too
     proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "track=kyalami", "run.progress=false",
-                             f"hydra.run.dir={out}"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                             "plant=commonroad_mb", f"hydra.run.dir={out}"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not (out / "run.mcap").exists() and time.time() < deadline:
