@@ -151,7 +151,10 @@ def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
     # commonroad_mb: a lap takes over a minute, so the interrupt lands mid-lap on a fast machine too
     proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "track=kyalami", "run.progress=false",
                              "plant=commonroad_mb", f"hydra.run.dir={out}"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            # an earlier test (a joblib sweep) may leave SIGINT ignored in this process,
+                            # and an ignored signal is inherited: give the child the default disposition
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not (out / "run.mcap").exists() and time.time() < deadline:
         time.sleep(0.2)
