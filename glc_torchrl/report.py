@@ -469,6 +469,11 @@ def _pct(a: float, b: float) -> str:
     return f"{100.0 * (a - b) / b:+.0f} %" if b else "n/a"
 
 
+def _glc_beats_both(cells: Mapping[str, Any], attr: str) -> bool:
+    """The GLC cell's ``attr`` ("ours" | "paper") is below both MPC's and Stanley's."""
+    return getattr(cells["glc"], attr) < min(getattr(cells[c], attr) for c in ("mpc", "stanley"))
+
+
 def summary_lines(tables: Sequence[Table]) -> list[str]:
     """Per plant and perturbation: on how many of the six tracks GLC beats both MPC and Stanley
     on overall MLE and RMSE (ours, and the paper's), where GLC loses and by how much; the steering
@@ -505,8 +510,7 @@ def summary_lines(tables: Sequence[Table]) -> list[str]:
                         losses.append(f"{label(track)}: GLC {cells['glc'].status}")
                     if all(cells[c].paper is not None for c in CONTROLLERS):
                         paper_of += 1
-                        if cells["glc"].paper < min(cells[c].paper for c in ("mpc", "stanley")):
-                            paper_n += 1
+                        paper_n += _glc_beats_both(cells, "paper")
                 name = label(metric).split()[0]
                 parts.append(f"{name} on {ours_n} of {ours_of} tracks (paper: {paper_n} of {paper_of})" if ours_of else
                              f"{name}: no track where all three completed the lap (paper: {paper_n} of {paper_of})")
@@ -537,10 +541,10 @@ def summary_lines(tables: Sequence[Table]) -> list[str]:
                     cells = {c: block.cells[(track, idx[c])] for c in CONTROLLERS}
                     if all(cells[c].status == "ok" and cells[c].ours is not None for c in CONTROLLERS):
                         of += 1
-                        n += cells["glc"].ours < min(cells[c].ours for c in ("mpc", "stanley"))
+                        n += _glc_beats_both(cells, "ours")
                     if all(cells[c].paper is not None for c in CONTROLLERS):
                         pof += 1
-                        pn += cells["glc"].paper < min(cells[c].paper for c in ("mpc", "stanley"))
+                        pn += _glc_beats_both(cells, "paper")
                 if of:
                     parts.append(f"{pert} on {n} of {of} tracks (paper: {pn} of {pof})")
             if parts:

@@ -242,18 +242,14 @@ class OnlineGLCLearner:
         X_hat_k rolled out by the GVM. Returns the final losses.
         """
         out: dict[str, float] = {}
-        for _ in range(int(gvm_steps)):
-            o = self.gvm_loss(batch)
-            self.opt_gvm.zero_grad(set_to_none=True)
-            o["loss_gvm"].backward()
-            self.opt_gvm.step()
-            out["loss_gvm"] = float(o["loss_gvm"].detach())
-        for _ in range(int(glc_steps)):
-            o = self.glc_loss(batch)
-            self.opt_glc.zero_grad(set_to_none=True)
-            o["loss_glc"].backward()
-            self.opt_glc.step()
-            out["loss_glc"] = float(o["loss_glc"].detach())
+        for loss_fn, opt, key, steps in ((self.gvm_loss, self.opt_gvm, "loss_gvm", gvm_steps),
+                                         (self.glc_loss, self.opt_glc, "loss_glc", glc_steps)):
+            for _ in range(int(steps)):
+                loss = loss_fn(batch)[key]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                out[key] = float(loss.detach())
         return out
 
     # ------------------------------------------------------------------ checkpoints

@@ -57,6 +57,7 @@ import torch
 from torch import Tensor
 
 from glc_torchrl.models.g2o import EdgeType, HeteroGraphSpec
+from glc_torchrl.reference import interpolate_window
 
 __all__ = [
     "WHEELS",
@@ -257,8 +258,6 @@ def desired_from_td(td: Mapping, mode: str = "algorithm1", t_s: float = 0.1, loo
     if mode == "algorithm1":
         return td["desired"]
     if mode == "lookahead":
-        from glc_torchrl.reference import interpolate_window
-
         s_q = td["progress_s_m"] + float(lookahead_steps) * float(t_s) * td["speed_m_s"].clamp_min(0.0)
         return interpolate_window(td["ref_window"], s_q)
     raise ValueError(f"unknown desired-point mode {mode!r}; valid: {', '.join(DESIRED_MODES)}")
