@@ -10,7 +10,10 @@ them (online learning rates 1e-3 GVM, 1e-5 GLC). Per-step latency at batch 1 on 
 median and p90 over ``--steps`` steps after a warm-up, for:
 
 - ``OnlineGLCLearner`` + ``make_glc_policy``: what a B = 1 run does (``OnlineLearningPolicy``); the
-  update runs on the fused engine (``OnlineGLCLearner.fast``);
+  update runs on the fused engine (``OnlineGLCLearner.fast``), the policy call on the same engine
+  and the update reuses its forward;
+- the same compiled (opt-in, ``controllers.batched.compile_online_step``: inductor, C++; the same
+  maths to float rounding); the first step compiles, its time is printed below the table;
 - the same with ``fast = False``: the GVMLoss / GLCLoss (LossModule) path;
 - ``BatchedOnlineLearningPolicy`` with E = 1 (the B > 1 path at B = 1; its update reuses the
   policy call's GLC forward).
@@ -18,8 +21,8 @@ median and p90 over ``--steps`` steps after a warm-up, for:
 "inference" is the policy call, "GVM update" / "GLC update" the learner's own split of
 ``update`` (reading the batch counts to the GVM part), "online step" the wall time of inference +
 update. Throughput: one online step of B learners on B env rows in one process
-(``BatchedOnlineLearningPolicy``) against B sequential single learners (each its policy call and
-its update), learner-steps/s and their ratio.
+(``BatchedOnlineLearningPolicy``; ``--compiled-throughput``: also compiled) against B sequential
+single learners (each its policy call and its update), learner-steps/s and their ratio.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from envs.builders import make_perturbed_params  # noqa: E402
 from envs.plants import make_plant  # noqa: E402
 from envs.track_env import TrackEnv  # noqa: E402
 from glc_torchrl.controllers import compose, make_pid  # noqa: E402
-from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy  # noqa: E402
+from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy, compile_online_step  # noqa: E402
 from glc_torchrl.controllers.glc import (  # noqa: E402
     GLC_IN_KEYS,
     GLC_VARIANTS,
@@ -102,12 +105,15 @@ def _obs(ro, k: int):
 
 
 def latency(learner: OnlineGLCLearner, ro, warmup: int, steps: int, mode: str) -> dict[str, np.ndarray]:
+    """Per-step times (ms) of ``mode``; for "compiled" also ``"compile"``: what compiling took."""
     learner = copy.deepcopy(learner)
     v = learner.glc_loss
     if mode == "batched":
         pol = BatchedOnlineLearningPolicy.from_learner(learner, 1)
     else:
-        learner.fast = mode == "fast"
+        learner.fast = mode in ("fast", "compiled")
+        if mode == "compiled":
+            compile_online_step(learner)
         pol = make_glc_policy(learner.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps)
     T = ro.shape[1]
     out = {k: [] for k in ("inference", "gvm", "glc", "total")}
@@ -128,13 +134,17 @@ def latency(learner: OnlineGLCLearner, ro, warmup: int, steps: int, mode: str) -
             out["gvm"].append(info["gvm_update_ms"])
             out["glc"].append(info["glc_update_ms"])
             out["total"].append(1e3 * (t2 - t0))
-    return {k: np.asarray(x) for k, x in out.items()}
+    res = {k: np.asarray(x) for k, x in out.items()}
+    if mode == "compiled":
+        res["compile"] = learner._fast_state.compiled
+    return res
 
 
-def throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, seq_steps: int) -> tuple[float, float]:
-    """(learner-steps/s batched, learner-steps/s sequential)."""
+def batched_throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, compile: bool = False) -> float:
+    """Learner-steps/s of one ``BatchedOnlineLearningPolicy`` step of B learners (``compile``: the
+    compiled step; its first call compiles, inside the warm-up)."""
     B, T = ro.shape[0], ro.shape[1]
-    pol = BatchedOnlineLearningPolicy.from_learner(learner, B)
+    pol = BatchedOnlineLearningPolicy.from_learner(learner, B, compile=compile)
     times = []
     for i in range(warmup + steps):
         k = i % T
@@ -144,7 +154,13 @@ def throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, seq_steps
         pol.online_update(tr)
         if i >= warmup:
             times.append(time.perf_counter() - t0)
-    batched = B / float(np.median(times))
+    return B / float(np.median(times))
+
+
+def throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, seq_steps: int) -> tuple[float, float]:
+    """(learner-steps/s batched, learner-steps/s sequential)."""
+    B, T = ro.shape[0], ro.shape[1]
+    batched = batched_throughput(learner, ro, warmup, steps)
     v = learner.glc_loss
     singles = [copy.deepcopy(learner) for _ in range(B)]
     pols = [make_glc_policy(s.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps) for s in singles]
@@ -171,8 +187,10 @@ def main() -> None:
     ap.add_argument("--seq-steps", type=int, default=5, help="timed steps of the B sequential learners")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--track-seed", type=int, default=3)
-    ap.add_argument("--modes", nargs="+", default=["fast", "batched", "reference"],
-                    choices=["fast", "batched", "reference"])
+    ap.add_argument("--compiled-throughput", action="store_true",
+                    help="also the B learners' step compiled (compiles graphs for E = --batch: a minute)")
+    ap.add_argument("--modes", nargs="+", default=["fast", "compiled", "batched", "reference"],
+                    choices=["fast", "compiled", "batched", "reference"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     track = generate_procedural_track(args.track_seed)
@@ -182,17 +200,27 @@ def main() -> None:
     learner = make_learner(args.variant)
     ro1 = rollout(track, 1, 120)
     names = {"fast": "OnlineGLCLearner + make_glc_policy (B = 1 runs)",
+             "compiled": "the same, compiled (`compile_online_step`)",
              "reference": "the same, LossModule path (`fast = False`)",
              "batched": "BatchedOnlineLearningPolicy, E = 1"}
     print(f"Batch 1, one thread, {args.steps} steps after {args.warmup} warm-up (ms, median / p90):\n")
     print("| path | inference | GVM update | GLC update | online step |")
     print("|---|---|---|---|---|")
+    compiled = None
     for mode in args.modes:
         r = latency(learner, ro1, args.warmup, args.steps, mode)
+        compiled = r.get("compile", compiled)
         cell = lambda x: f"{np.median(x):.3f} / {np.percentile(x, 90):.3f}"  # noqa: E731
         print(f"| {names[mode]} | {cell(r['inference'])} | {cell(r['gvm'])} | {cell(r['glc'])} | {cell(r['total'])} |")
     print(f"| paper (RTX 3070) | {PAPER_INFERENCE_MS:.0f} | {PAPER_TRAINING_MS:.0f} (training) | | "
           f"{PAPER_INFERENCE_MS + PAPER_TRAINING_MS:.0f} |")
+    if compiled is not None:
+        if compiled.failed is not None:
+            print(f"\ncompiled: compiling failed ({type(compiled.failed).__name__}), its row is the eager engine")
+        else:
+            cs = compiled.compile_s
+            print(f"\ncompiled: {sum(cs.values()):.1f} s compiling in the first step (inductor, C++ wrapper; "
+                  + ", ".join(f"{k} {x:.1f} s" for k, x in cs.items()) + "; less with inductor's disk cache warm)")
     if args.batch > 1:
         roB = rollout(track, args.batch, 60)
         b, s = throughput(learner, roB, 5, args.batch_steps, args.seq_steps)
@@ -201,6 +229,9 @@ def main() -> None:
         print("| path | learner-steps/s | ms per step of all learners |")
         print("|---|---|---|")
         print(f"| BatchedOnlineGLCLearner, E = {args.batch} | {b:.0f} | {1e3 * args.batch / b:.2f} |")
+        if args.compiled_throughput:
+            c = batched_throughput(learner, roB, 5, args.batch_steps, compile=True)
+            print(f"| BatchedOnlineGLCLearner, E = {args.batch}, compiled | {c:.0f} | {1e3 * args.batch / c:.2f} |")
         print(f"| {args.batch} sequential OnlineGLCLearner | {s:.0f} | {1e3 * args.batch / s:.2f} |")
         print(f"| ratio | {b / s:.1f}x | |")
 

@@ -117,11 +117,10 @@ def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt
     from glc_torchrl.controllers.glc import resolve_variant
 
     c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
-    key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "lr_glc", "lr_gvm", "gvm_epsilon_m",
+    key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "compile", "lr_glc", "lr_gvm", "gvm_epsilon_m",
                                                      "speed", "name", *VARIANT_FIELDS)}
     # the RESOLVED variant settings: a changed preset (GLC_VARIANTS) must not load an old file
     key["resolved"] = resolve_variant(c["variant"], **{k: c.get(k) for k in VARIANT_FIELDS})
-    key["lr_gvm_pretrain"] = c.get("lr_gvm")
     key["params"] = {k: [round(float(x), 12) for x in v.reshape(-1).tolist()]
                      for k, v in sorted(nominal_params[:1].items()) if torch.is_tensor(v) and v.is_floating_point()}
     key["plant"], key["dt_s"] = str(plant_name), float(dt_s)
@@ -135,8 +134,9 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
 
     Returns ``(learner, settings, info)``: ``settings`` is the resolved variant, ``info`` says
     where the weights came from (``{"checkpoint": path or None, "source": "loaded" | "pretrained"}``).
-    Pre-training: a dithered Stanley drives a procedural circuit (never an evaluation track) at the
-    nominal parameters; the GVM then the GLC are fitted to those transitions. The checkpoint
+    Pre-training (``envs.pretraining.pretrain_learner``): the GVM on predetermined excitation and
+    a dithered Stanley lap, then the GLC in the GVM's closed loop, on procedural circuits (never an
+    evaluation track) at the nominal parameters; its figures are ``info["pretrain"]``. The checkpoint
     (``glc_checkpoint_path``) is written when missing and loaded when present; either way the
     online optimisers start fresh, so a run from a loaded checkpoint equals one that pre-trained.
     A checkpoint of another architecture is a ValueError naming the differing fields.
@@ -144,9 +144,7 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     import os
 
     from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, resolve_variant
-    from glc_torchrl.controllers.online import DitheredStanley
     from glc_torchrl.models.gvm import GraphVehicleModel
-    from glc_torchrl.tracks import generate_procedural_track
 
     v = resolve_variant(cfg.variant, **{k: cfg[k] if isinstance(cfg, dict) else getattr(cfg, k)
                                          for k in VARIANT_FIELDS})
@@ -160,7 +158,7 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
               horizon_steps=int(v["horizon_steps"]))
-    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.lr_gvm, lr_glc=cfg.pretrain_lr_glc, **kw)
+    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc, **kw)
     ckpt = glc_checkpoint_path(cfg, nominal_params, plant_name, dt_s, vehicle_name)
     if ckpt is not None and ckpt.is_file():
         try:
@@ -172,24 +170,21 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
         except ValueError as e:
             raise ValueError(f"glc: checkpoint {ckpt}: {e}") from None
         source = "loaded"
+        pretrain_stats = state.get("pretrain")
     else:
-        track = generate_procedural_track(int(cfg.pretrain_track_seed))
-        params = nominal_params[:1].clone()
-        pre_env = TrackEnv(track, build_reference(track, dt_s=dt_s), plant, params, dt_s=dt_s, start_s_m=0.0,
-                           seed=int(cfg.seed))
-        stream = pre_env.rollout(int(cfg.pretrain_steps), compose(DitheredStanley(), make_pid(dt_s=dt_s)),
-                                 break_when_any_done=True)
-        learner.pretrain(stream, gvm_steps=int(cfg.pretrain_gvm_steps), glc_steps=int(cfg.pretrain_glc_steps))
+        from envs.pretraining import pretrain_learner
+
+        pretrain_stats = pretrain_learner(learner, cfg, plant, nominal_params[:1].clone(), dt_s)
         source = "pretrained"
         if ckpt is not None:
             ckpt.parent.mkdir(parents=True, exist_ok=True)
             tmp = ckpt.with_name(f".{ckpt.name}.{os.getpid()}.tmp")  # parallel jobs: atomic replace
-            torch.save(learner.state_dict(), tmp)
+            torch.save({**learner.state_dict(), "pretrain": pretrain_stats}, tmp)
             os.replace(tmp, ckpt)
     # Online learning starts with fresh optimisers at the online rates (same for both sources).
     learner.opt_gvm = torch.optim.Adam(gvm.parameters(), lr=float(cfg.lr_gvm))
     learner.opt_glc = torch.optim.Adam(glc.parameters(), lr=float(cfg.lr_glc))
-    info = {"checkpoint": None if ckpt is None else str(ckpt), "source": source}
+    info = {"checkpoint": None if ckpt is None else str(ckpt), "source": source, "pretrain": pretrain_stats}
     return learner, {"variant": cfg.variant, **v}, info
 
 
@@ -205,7 +200,11 @@ def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None 
         from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy
 
         return BatchedOnlineLearningPolicy.from_learner(learner, int(env.batch_size[0]), online=bool(cfg.online),
-                                                        settings={**v, **info})
+                                                        settings={**v, **info}, compile=bool(cfg.compile))
+    if cfg.compile:
+        from glc_torchrl.controllers.batched import compile_online_step
+
+        compile_online_step(learner, True)
     policy = make_glc_policy(learner.glc, env.dt_s, desired=v["desired"], lookahead_steps=float(v["lookahead_steps"]))
     return OnlineLearningPolicy(policy, learner, online=bool(cfg.online), settings={**v, **info})
 

@@ -192,7 +192,10 @@ class TrackEnv(EnvBase):
         brake = td.get("brake").to(self.dtype).clamp(0.0, 1.0)
         # Action channel: the misalignment offset acts between the command and the plant (D1).
         action = torch.stack([steer_cmd + params.get("steer_offset_rad"), throttle, brake], dim=-1)
-        new_state = self.plant.step(state, action, params, self.dt_s)
+        if self.plant.needs_observation:
+            new_state = self.plant.step(state, action, params, self.dt_s, observation=td)
+        else:
+            new_state = self.plant.step(state, action, params, self.dt_s)
 
         finite = self.plant.is_finite(new_state)
         # A non-finite plant state ends the episode; its rows keep the last finite state so the

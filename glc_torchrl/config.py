@@ -154,19 +154,29 @@ class GLCConfig(ControllerConfig):
     out_dim: int = 16  # M, node embedding width
     gvm_bias: Optional[bool] = None  # additive bias channel in the GVM (a steering offset becomes representable)
     gvm_frame: Optional[str] = None  # global (paper: Gamma on x_dot, y_dot) | body (on the car's lon/lat velocity)
-    lr_gvm: float = 1e-3
+    lr_gvm: float = 3e-4  # online; 1e-3 jitters Gamma and the GVM falls behind the bare prior
     lr_glc: float = 1e-5  # online; 1e-4 made the GLC unstable within a lap (max steer rate 9.6 rad/s)
     gvm_epsilon_m: float = 0.0  # the paper's gate: update the GVM only when its one-step error exceeds it
     online: bool = True  # online learning while driving (the paper: always on)
+    # compile the online step (inductor, C++; about 1 ms instead of 5 on one core; ~50 s the first
+    # time, then cached): equal to the eager step to float rounding; falls back with a warning
+    compile: bool = False
     seed: int = 0  # network initialisation
     # auto: a per-vehicle file in $GLC_CACHE_DIR/checkpoints (made on first use, then loaded);
     # none: pre-train in memory every run; a path: load it if it exists, else pre-train and save it
     checkpoint: Optional[str] = "auto"
-    pretrain_track_seed: int = 1  # procedural circuit (never an evaluation track)
-    pretrain_steps: int = 600  # transitions driven by a dithered Stanley
-    pretrain_gvm_steps: int = 50
-    pretrain_glc_steps: int = 200
+    # Pre-training (envs/pretraining.py), on procedural circuits pretrain_track_seed (GVM data,
+    # GLC warm start) and pretrain_track_seed + 1 (GLC in the GVM's closed loop); never an evaluation track
+    pretrain_track_seed: int = 1
+    pretrain_steps: int = 3000  # transitions of the predetermined excitation drive (GVM data)
+    pretrain_dither_steps: int = 600  # transitions of a dithered Stanley (GVM data, GLC warm start)
+    pretrain_gvm_steps: int = 2000  # minibatch Adam steps of the GVM on those transitions
+    pretrain_gvm_batch: int = 256
+    pretrain_lr_gvm: float = 1e-3
+    pretrain_glc_steps: int = 200  # full-batch warm-start steps of the GLC on the recorded dither states (ours)
     pretrain_lr_glc: float = 1e-3
+    pretrain_closed_loop_steps: int = 1500  # the paper's: the GLC drives the GVM and learns online
+    pretrain_closed_loop_lr_glc: float = 1e-5  # the online rate; 1e-4 left the circuit 38 times in 1500 steps
 
 
 #: controller name -> schema; later issues add theirs here.

@@ -17,7 +17,13 @@ from glc_torchrl.controllers.batched import (
     BatchedOnlineLearningPolicy,
     make_batched_glc_policy,
 )
-from glc_torchrl.controllers.glc import GLC_VARIANTS, GraphLateralController, OnlineGLCLearner, make_glc_policy
+from glc_torchrl.controllers.glc import (
+    GLC_IN_KEYS,
+    GLC_VARIANTS,
+    GraphLateralController,
+    OnlineGLCLearner,
+    make_glc_policy,
+)
 from glc_torchrl.models.g2o import G2O
 from glc_torchrl.models.graphs import GLC_SPEC, GVM_SPEC, make_glc_spec
 from glc_torchrl.models.gvm import GraphVehicleModel
@@ -345,7 +351,8 @@ def _run_cfg(csv, batch, overrides=()):
         return hydra_compose(config_name="config", overrides=[
             "controller=glc", "track=file", f"track.path={csv}", "run=quick", f"run.batch_size={batch}",
             "run.max_steps=120", "logger=results_only", "controller.pretrain_steps=400",
-            "controller.pretrain_gvm_steps=30", "controller.pretrain_glc_steps=100", *overrides])
+            "controller.pretrain_gvm_steps=30", "controller.pretrain_glc_steps=100",
+            "controller.pretrain_dither_steps=400", "controller.pretrain_closed_loop_steps=20", *overrides])
 
 
 def test_run_with_three_envs_equals_three_single_runs(tmp_path):
@@ -396,3 +403,134 @@ def test_many_learners_use_the_one_pass_kernels_and_agree(stadium_track, pretrai
         gvm, glc = b.learner_modules(e)
         torch.testing.assert_close(_flat(gvm), _flat(singles[e].gvm), atol=2e-3, rtol=0)  # 2 lr_gvm
         torch.testing.assert_close(_flat(glc), _flat(singles[e].glc), atol=2e-4, rtol=0)  # 2 lr_glc
+
+
+# ------------------------------------------------------------------------------------------------
+# the hand-written head and the compiled step (opt-in)
+
+
+@pytest.mark.parametrize("variant", list(GLC_VARIANTS))
+def test_hand_written_head_equals_autograd_head(stadium_track, pretrained, variant):
+    """_Engine's by-hand backward of the head after the networks (bicycle prior, the GVM's frame,
+    the Euler rollout, the losses) = autograd's through the same head: the same losses and, after
+    one step, the same Adam moments to float rounding, also with a left-out row (masked forms)."""
+    base = pretrained[0]["paper" if variant == "paper" else "improved"]
+    ro = _transition_rows(stadium_track)[:, 1].clone()  # [3]
+    ro["next", "speed_m_s"][1] = float("nan")  # row 1: out of the GVM loss only
+    outs, states = [], []
+    for hand in (True, False):
+        _, kw = _learner_kw(variant)
+        b = BatchedOnlineGLCLearner.from_learner(base, 3)
+        b.glc_error, b.desired = kw["glc_error"], kw["desired"]
+        b.lookahead_steps, b.rate_weight = kw["lookahead_steps"], kw["rate_weight"]
+        b.horizon_steps = kw.get("horizon_steps", 1)
+        assert b.engine.head.supported
+        b.engine.head.supported = hand  # False: autograd differentiates the head
+        outs.append(b.update(ro))
+        states.append([t.clone() for st in (b.gvm_adam, b.glc_adam) for t in (st.m, st.v)] + [b.glc_params])
+    for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m", "glc_position_error_m"):
+        torch.testing.assert_close(outs[0][k], outs[1][k], rtol=1e-6, atol=1e-9, equal_nan=True)
+    assert torch.equal(outs[0]["gvm_updated"], outs[1]["gvm_updated"])
+    for a, b in zip(states[0], states[1]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7 * float(b.abs().max()))
+
+
+def _compiled_vs_eager(learner, ro, steps, batched=None):
+    """(steer, losses, learner-or-batched) of `steps` policy calls + updates on rollout `ro`."""
+    from glc_torchrl.controllers.batched import compile_online_step
+
+    out = []
+    for comp in (False, True):
+        if batched is None:
+            lrn = copy.deepcopy(learner)
+            if comp:
+                compile_online_step(lrn)
+            v = lrn.glc_loss
+            pol = make_glc_policy(lrn.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps)
+        else:
+            pol = make_batched_glc_policy(BatchedOnlineGLCLearner.from_learner(learner, batched, compile=comp))
+            lrn = pol.module.learner
+        steer, losses = [], []
+        for k in range(steps):
+            obs = ro[:, k].select(*GLC_IN_KEYS).clone()
+            steer.append(pol(obs)["steer_cmd_rad"].clone())
+            info = lrn.update(ro[:, k:k + 1]) if batched is None else lrn.update(
+                ro[:, k], row_mask=torch.tensor([True, k < 1, True]))
+            losses.append(torch.tensor([float(info["loss_gvm"][0]) if batched else info["loss_gvm"],
+                                        float(info["loss_glc"][0]) if batched else info["loss_glc"]]))
+        out.append((torch.stack(steer), torch.stack(losses), lrn))
+    return out
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_eager_to_float_rounding(stadium_track, pretrained):
+    """compile_online_step (OnlineGLCLearner + make_glc_policy) and BatchedOnlineGLCLearner(compile=True)
+    compute the eager engine's step: steer, losses, Adam state to float rounding (inductor fuses and
+    reorders float ops), weights to a few learning rates (see test_fast_update_equals_loss_modules).
+    Compiling takes tens of seconds (less with inductor's disk cache warm)."""
+    base = pretrained[0]["improved"]
+    ro = _transition_rows(stadium_track, steps=4)  # [3, 4]
+    (s0, l0, eager), (s1, l1, comp) = _compiled_vs_eager(base, ro[:1], 3)
+    assert comp._fast_state.compiled is not None and comp._fast_state.compiled.failed is None
+    assert set(comp._fast_state.compiled.compile_s) == {"policy", "gvm_step", "glc_step"}
+    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=0)
+    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    assert comp.num_gvm_steps == eager.num_gvm_steps and _adam(comp.opt_glc, comp.glc)[2] == _adam(eager.opt_glc,
+                                                                                                 eager.glc)[2]
+    lr = base.opt_glc.param_groups[0]["lr"]
+    torch.testing.assert_close(_flat(comp.glc), _flat(eager.glc), atol=6 * lr, rtol=0)
+    # E = 3 learners, learner 1 sitting out from step 1 on (row_mask): the same graph, its state kept
+    (s0, l0, eager), (s1, l1, comp) = _compiled_vs_eager(base, ro, 3, batched=3)
+    assert comp.compiled is not None and comp.compiled.failed is None
+    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=0)
+    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    assert comp.glc_adam.steps == eager.glc_adam.steps and comp.gvm_adam.steps == eager.gvm_adam.steps
+    torch.testing.assert_close(comp.glc_params, eager.glc_params, atol=6 * lr, rtol=0)
+
+
+def test_compile_failure_falls_back_to_the_eager_engine(stadium_track, pretrained, monkeypatch):
+    """Where inductor cannot compile (e.g. no C++ compiler), the opt-in warns once and the learner
+    runs the eager engine: the same numbers as never asking for it, nothing half-applied."""
+    import torch._inductor.compile_fx as cfx
+
+    def fail(*a, **k):
+        raise RuntimeError("no C++ compiler (test)")
+
+    monkeypatch.setattr(cfx, "compile_fx", fail)
+    base = pretrained[0]["improved"]
+    ro = _transition_rows(stadium_track, steps=3)[:1]
+    with pytest.warns(RuntimeWarning, match="running the eager engine"):
+        (s0, l0, eager), (s1, l1, comp) = _compiled_vs_eager(base, ro, 3)
+    assert isinstance(comp._fast_state.compiled.failed, RuntimeError)
+    assert torch.equal(s0, s1) and torch.equal(l0, l1)
+    assert torch.equal(_flat(comp.glc), _flat(eager.glc)) and torch.equal(_flat(comp.gvm), _flat(eager.gvm))
+
+
+def test_single_learner_storage_layouts_agree(stadium_track, pretrained, monkeypatch):
+    """OnlineGLCLearner's engine keeps the parameters in the fused layout (the module's parameters
+    are strided views of it); where they could not be, the modules' order (gathered at every use):
+    the same numbers bit for bit, and the module, torch's optimiser and the engine share memory."""
+    from glc_torchrl.controllers.batched import _AliasedNet
+
+    base = pretrained[0]["improved"]
+    ro = _transition_rows(stadium_track, steps=3)[:1]
+    runs = []
+    for fused in (True, False):
+        if not fused:
+            monkeypatch.setattr(_AliasedNet, "fused_views", staticmethod(lambda plan, params: None))
+        lrn = copy.deepcopy(base)
+        v = lrn.glc_loss
+        pol = make_glc_policy(lrn.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps)
+        steer = []
+        for k in range(3):
+            steer.append(pol(ro[:, k].select(*GLC_IN_KEYS).clone())["steer_cmd_rad"])
+            lrn.update(ro[:, k:k + 1])
+        st = lrn._fast_state
+        assert st.glc.fused == fused and st.engine.fused_storage == fused
+        p = next(iter(lrn.glc.parameters()))
+        assert p.untyped_storage().data_ptr() == st.glc.flat.untyped_storage().data_ptr()
+        assert lrn.opt_glc.state[p]["exp_avg"].untyped_storage().data_ptr() == st.glc.m.untyped_storage().data_ptr()
+        runs.append((torch.cat(steer), _flat(lrn.glc), _flat(lrn.gvm), _adam(lrn.opt_glc, lrn.glc)[:2]))
+    (s0, c0, g0, (m0, v0)), (s1, c1, g1, (m1, v1)) = runs
+    assert torch.equal(s0, s1) and torch.equal(c0, c1) and torch.equal(g0, g1)
+    assert torch.equal(m0, m1) and torch.equal(v0, v1)

@@ -18,17 +18,24 @@ num_layers: 2
 out_dim: 16
 gvm_bias: null
 gvm_frame: null       # global (paper) | body
-lr_gvm: 1.0e-3
+lr_gvm: 3.0e-4         # online; 1e-3 jitters Gamma and the GVM falls behind the bare prior
 lr_glc: 1.0e-5         # online rate; 1e-4 went unstable within a Kyalami lap
 gvm_epsilon_m: 0.0
 online: true
+compile: false         # compiled online step (inductor): ~1 ms instead of ~5 ms; ~50 s compile once
 seed: 0
 checkpoint: auto       # auto: per-vehicle file in $GLC_CACHE_DIR/checkpoints, made on first use | none | a path
+# pre-training (envs/pretraining.py) on procedural circuits pretrain_track_seed and +1
 pretrain_track_seed: 1
-pretrain_steps: 600
-pretrain_gvm_steps: 50
-pretrain_glc_steps: 200
+pretrain_steps: 3000            # excitation drive (steps, sines, chirps, holds across speeds): GVM data
+pretrain_dither_steps: 600      # dithered Stanley: GVM data and the GLC warm start
+pretrain_gvm_steps: 2000        # minibatch Adam steps of the GVM
+pretrain_gvm_batch: 256
+pretrain_lr_gvm: 1.0e-3
+pretrain_glc_steps: 200         # GLC warm start on the recorded dither states (ours)
 pretrain_lr_glc: 1.0e-3
+pretrain_closed_loop_steps: 1500  # the paper's GLC pre-training: the GLC drives the GVM, learning online
+pretrain_closed_loop_lr_glc: 1.0e-5  # the online rate; 1e-4 left the circuit 38 times in 1500 steps
 speed:
   kp: 0.5
   ki: 0.1

@@ -37,6 +37,9 @@ class Plant:
     name: str = "plant"
     state_dim: int = 0
     state_names: tuple[str, ...] = ()
+    #: True: ``TrackEnv`` calls ``step(..., observation=td)`` with the observation at step k (a
+    #: learned model whose inputs are in track coordinates, ``envs.plants.gvm.GVMPlant``).
+    needs_observation: bool = False
 
     def initial_state(self, pose: torch.Tensor, speed_m_s: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         """State ``[B, n]`` of cars at ``pose [B, 3]`` = (x_m, y_m, heading_rad) at CW, moving

@@ -10,24 +10,33 @@ steered by learner e's GLC) and ``BatchedOnlineLearningPolicy`` the run-loop wra
 (``online_update`` / ``run_stats``, as ``OnlineLearningPolicy``); ``envs/builders.py`` uses them for
 ``controller=glc`` with ``run.batch_size`` > 1.
 
-**Engine** (``_Engine``; also ``OnlineGLCLearner.update``'s fast path, E = 1): plain tensors, no
-TensorDict in the hot path, networks differentiated by hand, Adam on ONE flat tensor per network.
+**Engine** (``_Engine``; also ``OnlineGLCLearner.update``'s fast path, E = 1, and the call of
+``make_glc_policy`` on a GLC that such a learner trains): plain tensors, no TensorDict in the hot
+path, no autograd, Adam on ONE storage tensor per network. At batch 1 a step is a few hundred
+tiny ops, so their number, not their arithmetic, is the cost; hence:
 
-- Parameters of a network live in a flat ``[E, P]`` tensor in the module's ``named_parameters``
-  order (learner e's weights are ``flat[e]``; Adam's moments have the layout of torch's). For the
-  single learner the module's ``nn.Parameter`` s, and its torch Adam's ``exp_avg`` /
-  ``exp_avg_sq`` / ``step``, are views into flat tensors (``_AliasedNet``): module, optimiser
-  (``pretrain``, checkpoints) and engine read and write the same memory.
+- Parameters live in the fused layout of ``NetPlan.to_fused`` (``[E, P']``: the G2O's per-layer
+  blocks, then the MLP; entries that hold no parameter are 0 and stay 0), so the network's blocks
+  are views and its gradient needs no scatter. For the single learner the module's
+  ``nn.Parameter`` s are strided views into that storage, and its torch Adam's ``exp_avg`` /
+  ``exp_avg_sq`` / ``step`` views into moments of the same layout (``_AliasedNet``): module,
+  optimiser (``pretrain``, checkpoints) and engine read and write the same memory.
 - Networks run through ``G2O``'s fused layout (``models/g2o.py``, ``FusedG2OLayout``: a few large
   ops per layer; ``G2O.forward`` itself runs it, so the policy and the learner compute the same
-  numbers) and the MLP with the kernels of ``nn.Linear``. Their backward is written by hand
-  (``FusedG2OLayout.backward``, ``NetPlan.mlp_bwd``: no autograd graph over ~140 small ops);
-  autograd differentiates only the head after them (Gamma, b -> the model's own ``_apply`` and
-  Euler rollout -> the loss of objectives.py) and its gradient enters the hand-written part.
-  ``_Engine(manual=False)`` runs autograd through everything (the cross-check).
-- The GLC step's G_m reuses the GVM step's wheel nodes and edge features (only the steer node
-  changes); in the batched policy path the update reuses the policy call's Y_d and GLC forward of
-  the very same observation (``_PolicyCache``, compared value by value, invalidated by a GLC step).
+  numbers) and the MLP with the kernels of ``nn.Linear``; their backward is written by hand
+  (``FusedG2OLayout.backward``, ``NetPlan.mlp_bwd``). So is the head after them (``_HandHead``:
+  Gamma, b -> the GVM's ``apply_correction`` in its frame -> the Euler rollout of the bicycle prior -> the
+  losses of objectives.py), whose forward is checked bit for bit against the model's once;
+  ``_Engine(manual=False)`` runs autograd through everything (the cross-check), and a GVM whose
+  head ``_HandHead`` does not mirror keeps autograd for the head.
+- Graph inputs are built in the fused layout directly (``_GraphInputs``, checked once against
+  graphs.py's builders): edge features depend only on the car's geometry and t_s and are built
+  once; G_m's wheel nodes are G_c's current nodes; the GLC step's G_m differs from the GVM step's
+  only in the steer node.
+- The update reuses the policy call's Y_d, G_c and GLC forward of the very same observation
+  (``_PolicyCache``: compared value by value, invalid once the GLC's storage changed), in the
+  batched policy (``record_policy_graph``) and, for the single learner, in ``make_glc_policy``'s
+  call (``fast_policy_forward``).
 - Rows with a non-finite input (the rows ``GVMLoss`` / ``GLCLoss`` leave out) or masked rows are
   replaced by zeros before the forward (so their gradient is exactly 0) and left out of their
   learner's mean; a learner with no valid row (or gated by its own epsilon) gets no Adam step: its
@@ -35,12 +44,24 @@ TensorDict in the hot path, networks differentiated by hand, Adam on ONE flat te
 - Adam is torch.optim.Adam's default (single-tensor) maths operation for operation (lerp_, mul_,
   addcmul_, sqrt, division by the float32 bias correction, add eps, addcdiv), with one step count
   per learner; when every learner steps with the same count it is literally the same calls.
+
+These make a step about 1.5x faster than the engine with autograd through the head and gathered
+parameters, with the same numbers bit for bit (float64 sums of the head's backward in another
+order than autograd's did not change a float32 gradient in our runs; a tie could flip one ulp).
+
+**Compiled step** (opt-in, ``CompiledStep``: ``compile_online_step(learner)``,
+``BatchedOnlineGLCLearner(..., compile=True)``): the step as two inductor graphs (GVM step, GLC
+step, each with its Adam step) and the policy's forward as a third, in generated C++; the same
+maths to float rounding, several times faster again at batch 1; falls back to this engine with a
+warning where compiling fails.
 """
 from __future__ import annotations
 
 import copy
 import math
+import operator
 import time
+import weakref
 from typing import Any, Sequence
 
 import numpy as np
@@ -52,9 +73,19 @@ from torch.nn import functional as F
 
 from glc_torchrl.controllers.glc import GLC_IN_KEYS, GLC_OUT_KEYS, GraphLateralController, OnlineGLCLearner
 from glc_torchrl.controllers.timing import TimedModule
-from glc_torchrl.models.bicycle import kinematic_bicycle_derivative
+from glc_torchrl.models.bicycle import RHO_AIR_KG_M3, kinematic_bicycle_derivative, throttle_to_accel
 from glc_torchrl.models.g2o import G2O
-from glc_torchrl.models.graphs import DESIRED_MODES, GVM_NODE_ORDER, desired_from_td, glc_graph_inputs, gvm_graph_inputs
+from glc_torchrl.models.graphs import (
+    _SIGN_X,
+    _SIGN_Y,
+    DESIRED_MODES,
+    GVM_NODE_ORDER,
+    _current_wheel_features,
+    _wrap,
+    desired_from_td,
+    glc_graph_inputs,
+    gvm_graph_inputs,
+)
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import STEER_LIMIT_RAD, wrap_angle_t
 
@@ -144,8 +175,11 @@ class NetPlan:
         types = fz.types
         if self.kind == "gvm":
             self.bias = bool(module.bias)
+            self.frame = getattr(module, "frame", "global")
+            #: the model's correction rule is GraphVehicleModel's own (``_HandHead`` mirrors it)
+            self.standard_apply = type(module).apply_correction is GraphVehicleModel.apply_correction
             # chi_dot from (Gamma, b, f, theta): the model's own rule (its ``frame``), else Gamma f + b
-            self.apply = getattr(module, "_apply", None)
+            self.apply = getattr(module, "apply_correction", None)
             self.head_nodes = torch.tensor([types.index(t) * fz.n + i for t in GVM_NODE_ORDER
                                             for i in range(g2o.spec.num_nodes(t))])
         else:
@@ -246,8 +280,10 @@ class NetPlan:
         parts = []
         for k, shape in zip(self.block_names, self.block_shapes):
             g = grads.get(k)
-            parts.append(torch.zeros(E, int(np.prod(shape)), dtype=dtype) if g is None
-                         else g.expand(E, *shape).reshape(E, -1))
+            if g is None:
+                parts.append(torch.zeros(E, int(np.prod(shape)), dtype=dtype))
+            else:  # only the bias blocks' gradient is broadcast over their slots
+                parts.append((g if g.shape[1:] == shape else g.expand(E, *shape)).reshape(E, -1))
         return torch.cat(parts, dim=1).masked_fill_(self.phantom, 0.0)
 
     def grad_flat_dict(self, grads: dict[str, Tensor], E: int, dtype: torch.dtype = _F32) -> Tensor:
@@ -265,12 +301,66 @@ class NetPlan:
 # ----------------------------------------------------------------------------------------------
 
 
-class _Rows:
-    """The tensors of a transition batch as ``[N]`` rows, N = E * R (learner-major)."""
+class _Obs:
+    """The observation tensors the GLC reads (``GLC_IN_KEYS``) as ``[N]`` rows, N = E * R
+    (learner-major), and Y_d: what the policy and the update share."""
 
-    def __init__(self, batch: TensorDictBase, E: int, desired_mode: str, t_s: float, lookahead_steps: float,
-                 row_mask: Tensor | None = None, cache: "_PolicyCache | None" = None):
-        bs = batch.batch_size
+    #: compared value by value to reuse a policy call's work (``_PolicyCache``)
+    KEYS = ("pose", "speed", "wheels_sd", "heading_error", "prev_steer", "lateral_error", "progress", "desired_raw")
+    GEOMETRY = ("wheelbase_m", "track_front_m", "track_rear_m")
+
+    E: int
+    R: int
+    N: int
+    ref_window: Tensor | None
+    params: dict[str, Tensor]
+
+    @classmethod
+    def from_values(cls, v: dict[str, Tensor], E: int, desired_mode: str, t_s: float,
+                    lookahead_steps: float) -> "_Obs":
+        """From the policy's inputs (``GLC_IN_KEYS`` by their last name)."""
+        speed = v["speed_m_s"]
+        N = speed.numel()
+        if N % E:
+            raise ValueError(f"{N} env rows do not split over {E} learners")
+        nd = speed.dim()
+        r = lambda k: v[k].reshape(N, *v[k].shape[nd:])  # noqa: E731
+        o = cls.__new__(cls)
+        o.E, o.R, o.N = E, N // E, N
+        o.pose, o.speed, o.wheels_sd = r("pose"), r("speed_m_s"), r("wheels_sd_m")
+        o.heading_error, o.prev_steer = r("heading_error_rad"), r("prev_steer_cmd_rad")
+        o.lateral_error, o.progress, o.desired_raw = r("lateral_error_m"), r("progress_s_m"), r("desired")
+        o.ref_window = r("ref_window") if desired_mode == "lookahead" else None
+        o.params = {k: r(k) for k in cls.GEOMETRY}
+        o.desired_mode, o.t_s, o.lookahead_steps = desired_mode, float(t_s), float(lookahead_steps)
+        o.desired = o.desired_point()
+        return o
+
+    def desired_point(self) -> Tensor:
+        return desired_from_td({"desired": self.desired_raw, "ref_window": self.ref_window,
+                                "progress_s_m": self.progress, "speed_m_s": self.speed},
+                               self.desired_mode, self.t_s, self.lookahead_steps)
+
+    def settings(self) -> tuple:
+        """What Y_d and G_c depend on besides the tensors."""
+        return self.desired_mode, self.t_s, self.lookahead_steps
+
+    def er(self, t: Tensor) -> Tensor:
+        return t.view(self.E, self.R, *t.shape[1:])
+
+
+class _Rows(_Obs):
+    """The tensors of a transition batch as ``[N]`` rows, N = E * R (learner-major).
+
+    ``cache``: a policy call's ``_PolicyCache``; kept (``self.cache``) only where it was made from
+    this very observation, with these Y_d settings and the current weights in ``glc_storage``.
+    ``batch`` may also be a plain nested dict of the same entries (``_read_batch``; then with
+    ``batch_shape``): the compiled step builds its rows inside the graph from one."""
+
+    def __init__(self, batch: TensorDictBase | dict, E: int, desired_mode: str, t_s: float, lookahead_steps: float,
+                 row_mask: Tensor | None = None, cache: "_PolicyCache | None" = None,
+                 glc_storage: Tensor | None = None, batch_shape: Sequence[int] | None = None):
+        bs = batch.batch_size if batch_shape is None else torch.Size(batch_shape)
         N = int(bs.numel())
         if N % E:
             raise ValueError(f"batch of {N} transitions does not split over {E} learners")
@@ -294,8 +384,7 @@ class _Rows:
         self.throttle = rows(g("throttle")).clamp(0.0, 1.0)
         self.brake = rows(g("brake")).clamp(0.0, 1.0)
         params = g("params")
-        self.params = {k: rows(params.get(k)) for k in ("wheelbase_m", "track_front_m", "track_rear_m",
-                                                        *_BICYCLE_KEYS[1:])}
+        self.params = {k: rows(params.get(k)) for k in (*self.GEOMETRY, *_BICYCLE_KEYS[1:])}
         nxt = g("next")
         self.pose_next = rows(nxt.get("pose"))
         self.speed_next = rows(nxt.get("speed_m_s"))
@@ -308,13 +397,11 @@ class _Rows:
         self.desired_mode, self.t_s, self.lookahead_steps = desired_mode, float(t_s), float(lookahead_steps)
         self.X = torch.cat([self.pose, self.speed.unsqueeze(-1)], dim=-1)  # state_from_td
         self.X_next = torch.cat([self.pose_next, self.speed_next.unsqueeze(-1)], dim=-1)
-        self.cache = cache if cache is not None and cache.matches(self) else None
+        self.cache = cache if cache is not None and cache.matches(self, glc_storage) else None
         if self.cache is not None:  # the policy's call on this very observation computed it
-            self.desired = self.cache.desired
+            self.desired = self.cache.obs.desired
         else:
-            self.desired = desired_from_td({"desired": self.desired_raw, "ref_window": self.ref_window,
-                                            "progress_s_m": self.progress, "speed_m_s": self.speed},
-                                           desired_mode, t_s, lookahead_steps)
+            self.desired = self.desired_point()
 
     def valid(self, which: str) -> Tensor:
         """[N] bool: the rows GVMLoss / GLCLoss keep (``_valid`` there)."""
@@ -335,38 +422,38 @@ class _Rows:
             v = getattr(self, k)
             shape = (self.N,) + (1,) * (v.dim() - 1)
             setattr(out, k, torch.where(ok.view(shape), v, torch.zeros((), dtype=v.dtype)))
+        out.cache = None
         return out
-
-    def er(self, t: Tensor) -> Tensor:
-        return t.view(self.E, self.R, *t.shape[1:])
 
     def bicycle_params(self) -> dict[str, Tensor]:
         return {k: self.er(self.params[k]) for k in _BICYCLE_KEYS}
 
 
 class _PolicyCache:
-    """What the batched policy computed for an observation (G_c, Y_d and the GLC forward with its
-    autograd graph): the update of that very transition reuses it instead of computing it again.
-    Valid only for the same observation (compared value by value) and unchanged GLC weights."""
+    """What a policy call computed for an observation (Y_d, G_c's nodes and the GLC forward with
+    what its by-hand backward needs): the update of that very transition reuses it instead of
+    computing it again. Valid only for the same observation (compared value by value), the same
+    Y_d settings and unchanged GLC weights: ``storage`` is the tensor the weights live in and its
+    in-place version counter moves with every Adam step, ``copy_``, optimiser step or load into it
+    or into any of its views (the module's aliased parameters)."""
 
-    KEYS = ("pose", "speed", "wheels_sd", "heading_error", "prev_steer", "lateral_error", "progress", "desired_raw")
+    def __init__(self, storage: Tensor, obs: _Obs, X: Tensor, delta: Tensor, aux: tuple):
+        self.storage, self.version = storage, storage._version
+        self.obs, self.X, self.delta, self.aux = obs, X, delta, aux
 
-    def __init__(self, owner, version: int, values: dict[str, Tensor], desired: Tensor, delta: Tensor, aux: tuple):
-        self.owner, self.version = owner, version
-        self.values, self.desired, self.delta, self.aux = values, desired, delta, aux
-
-    def matches(self, rows: "_Rows") -> bool:
-        if self.owner.glc_version != self.version or self.delta.shape != (rows.E, rows.R):
+    def matches(self, rows: _Rows, storage: Tensor | None) -> bool:
+        o = self.obs
+        if (storage is not self.storage or storage._version != self.version or o.settings() != rows.settings()
+                or self.delta.shape != (rows.E, rows.R)):
             return False
-        v = self.values
-        if not all(torch.equal(v[k], getattr(rows, k)) for k in self.KEYS):
+        if not all(torch.equal(getattr(o, k), getattr(rows, k)) for k in o.KEYS):
             return False
-        if rows.ref_window is not None and not torch.equal(v["ref_window"], rows.ref_window):
+        if rows.ref_window is not None and not torch.equal(o.ref_window, rows.ref_window):
             return False
-        return all(torch.equal(v[k], rows.params[k]) for k in ("wheelbase_m", "track_front_m", "track_rear_m"))
+        return all(torch.equal(o.params[k], rows.params[k]) for k in o.GEOMETRY)
 
 
-def _glc_inputs(rows: _Rows, t_s: float, spec) -> tuple[dict, dict]:
+def _glc_inputs(rows: _Obs, t_s: float, spec) -> tuple[dict, dict]:
     ref_heading = rows.pose[:, 2] - rows.heading_error
     p = rows.params
     return glc_graph_inputs(rows.wheels_sd, rows.speed, rows.heading_error, rows.prev_steer, rows.lateral_error,
@@ -374,14 +461,309 @@ def _glc_inputs(rows: _Rows, t_s: float, spec) -> tuple[dict, dict]:
                             p["track_rear_m"], t_s, spec=spec, dtype=_F32)
 
 
-def _gvm_inputs(rows: _Rows, steer: Tensor, t_s: float) -> tuple[dict, dict]:
+def _gvm_inputs(rows: _Obs, steer: Tensor, t_s: float) -> tuple[dict, dict]:
     p = rows.params
     return gvm_graph_inputs(rows.wheels_sd, rows.speed, rows.heading_error, rows.prev_steer, steer, rows.throttle,
                             p["wheelbase_m"], p["track_front_m"], p["track_rear_m"], t_s, dtype=_F32)
 
 
+class _GraphInputs:
+    """G_m's and G_c's inputs directly in the fused layout (``X [E, R, T, n, F]``, ``Eall``), in a
+    fraction of the ops of graphs.py's builders + ``FusedG2OLayout.nodes`` / ``.edges``:
+
+    - edge features depend only on the car's geometry and t_s (wheel distances, t_s, both constant
+      over a run): built with graphs.py's builder once and reused while the geometry's values and
+      t_s are the same;
+    - G_c's node features are ``glc_graph_inputs``' expressions without its edges, cast once;
+    - G_m's wheel nodes ARE G_c's current nodes (both ``_current_wheel_features``), so a policy
+      call's G_c gives them; its actuator nodes (steer, throttle) are the only part that differs
+      between the GVM step and the GLC step.
+
+    The first build of each kind is compared with graphs.py's bit for bit (graphs.py stays the
+    definition): a difference raises, naming what to update here."""
+
+    def __init__(self, gvm_plan: "NetPlan", glc_plan: "NetPlan", glc_spec):
+        self.gp, self.cp, self.glc_spec = gvm_plan, glc_plan, glc_spec
+        gz, cz = gvm_plan.fz, glc_plan.fz
+        self.t_wheel, self.t_act = gz.types.index("wheel"), gz.types.index("actuator")
+        self.t_cur, self.t_des = cz.types.index("current"), cz.types.index("desired")
+        self._edges: dict[str, tuple | None] = {"gvm": None, "glc": None, "both": None}
+        self._checked: set[str] = set()
+        self._signs: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
+
+    # -------------------------------------------------------------- edges (constant)
+    def edges(self, which: str, obs: _Obs, t_s: float) -> Tensor | None:
+        """``Eall [E, R, n_e, D]`` of G_m (``which="gvm"``) or G_c (``"glc"``) for ``obs``' geometry."""
+        return self.edges_of(which, obs.params, obs.E, obs.R, t_s)
+
+    def edges_of(self, which: str, geometry: dict[str, Tensor], E: int, R: int, t_s: float) -> Tensor | None:
+        """``edges`` from the geometry rows ``{wheelbase_m, track_front_m, track_rear_m: [N]}``
+        (``which="both"``: the pair (G_m's, G_c's), one comparison)."""
+        geo = [geometry[k] for k in _Obs.GEOMETRY]
+        hit = self._edges[which]
+        if (hit is not None and hit[0] == (E, R, float(t_s))
+                and all(torch.equal(a, b) for a, b in zip(hit[1], geo))):
+            return hit[2]
+        if which == "both":
+            value = (self.edges_of("gvm", geometry, E, R, t_s), self.edges_of("glc", geometry, E, R, t_s))
+            self._edges[which] = ((E, R, float(t_s)), [t.clone() for t in geo], value)
+            return value
+        wb, tf, tr = geo
+        N = wb.shape[0]
+        z = wb.new_zeros(N)  # the node inputs do not enter the edge features
+        if which == "gvm":
+            ea = gvm_graph_inputs(wb.new_zeros(N, 4, 2), z, z, z, z, z, wb, tf, tr, t_s, dtype=_F32)[1]
+            value = self.gp.edges(ea, E, R)
+        else:
+            ea = glc_graph_inputs(wb.new_zeros(N, 4, 2), z, z, z, z, z, z, wb.new_zeros(N, 6), wb, tf, tr, t_s,
+                                  spec=self.glc_spec, dtype=_F32)[1]
+            value = self.cp.edges(ea, E, R)
+        self._edges[which] = ((E, R, float(t_s)), [t.clone() for t in geo], value)
+        return value
+
+    # -------------------------------------------------------------- nodes
+    def glc_nodes(self, obs: _Obs, check: bool = True) -> Tensor:
+        """G_c's nodes ``[E, R, T, n, F]`` float32 (``glc_graph_inputs``' x; ``check=False``: without
+        the one-time comparison, for a traced graph)."""
+        p = obs.params
+        dt = obs.speed.dtype
+        if dt not in self._signs:
+            self._signs[dt] = (torch.tensor(_SIGN_X, dtype=dt), torch.tensor(_SIGN_Y, dtype=dt))
+        sx, sy = self._signs[dt]
+        ref_heading = obs.pose[:, 2] - obs.heading_error
+        d = obs.desired
+        track = torch.stack([p["track_front_m"], p["track_front_m"], p["track_rear_m"], p["track_rear_m"]], dim=-1)
+        ds = (d[..., 5] - obs.progress).unsqueeze(-1) + sx * (0.5 * p["wheelbase_m"]).unsqueeze(-1)
+        dd = (-obs.lateral_error).unsqueeze(-1) + sy * 0.5 * track
+        theta = _wrap(d[..., 2] - ref_heading).unsqueeze(-1).expand_as(ds)
+        x = {"current": _current_wheel_features(obs.wheels_sd, obs.speed, obs.heading_error, obs.prev_steer).to(_F32),
+             "desired": torch.stack([ds, dd, theta], dim=-1).to(_F32)}
+        X = self.cp.nodes(x, obs.E, obs.R)
+        if check and "glc" not in self._checked:
+            ref = self.cp.nodes(_glc_inputs(obs, obs.t_s, self.glc_spec)[0], obs.E, obs.R)
+            if not torch.equal(ref, X):
+                raise RuntimeError("glc_graph_inputs' node features changed: update _GraphInputs.glc_nodes")
+            self._checked.add("glc")
+        return X
+
+    def wheel_nodes(self, obs: _Obs, cache: _PolicyCache | None = None) -> Tensor:
+        """G_m's wheel nodes ``[E, R, n, F]`` float32: the policy's G_c current nodes where ``cache``
+        is given (made from this observation), else ``_current_wheel_features``."""
+        if cache is not None:
+            return cache.X[:, :, self.t_cur]
+        w = _current_wheel_features(obs.wheels_sd, obs.speed, obs.heading_error, obs.prev_steer).to(_F32)
+        pad_f, pad_n = self.gp.fz.layers[0].F - w.shape[-1], self.gp.fz.n - w.shape[-2]
+        if pad_f or pad_n:
+            w = F.pad(w, (0, pad_f, 0, pad_n))
+        return w.view(obs.E, obs.R, *w.shape[1:])
+
+    def gvm_nodes(self, wheels: Tensor, steer: Tensor, throttle: Tensor, obs: _Obs | None = None) -> Tensor:
+        """G_m's nodes ``[E, R, T, n, F]`` float32 from its wheel nodes and the actuators [N]
+        (``obs``: the rows, for the one-time comparison with ``gvm_graph_inputs``)."""
+        E, R, n, Fm = wheels.shape
+        act = torch.stack([steer, throttle], dim=-1).to(_F32).view(E, R, 2, 1)
+        act = F.pad(act, (0, Fm - 1, 0, n - 2))
+        slabs = (wheels, act) if self.t_wheel < self.t_act else (act, wheels)
+        X = torch.stack(slabs, dim=2)
+        if "gvm" not in self._checked and obs is not None:
+            ref = self.gp.nodes(_gvm_inputs(obs, steer, obs.t_s)[0], E, R)
+            if not torch.equal(ref, X):
+                raise RuntimeError("gvm_graph_inputs' node features changed: update _GraphInputs.gvm_nodes")
+            self._checked.add("gvm")
+        return X
+
+
 def _smooth_l1(e: Tensor) -> Tensor:
     return F.smooth_l1_loss(e, torch.zeros_like(e), beta=1.0, reduction="none")
+
+
+def _smooth_l1_bwd(d: Tensor, e: Tensor) -> Tensor:
+    """d/de of ``_smooth_l1(e)`` (beta 1) times ``d``: aten's ``smooth_l1_loss_backward`` with a zero
+    target (``e * d`` inside |e| <= 1, ``sign(e) * d`` outside), the same numbers."""
+    return e.clamp(-1.0, 1.0) * d
+
+
+# ----------------------------------------------------------------------------------------------
+# The head after the networks (Gamma, b -> the GVM's Euler rollout), its backward by hand
+# ----------------------------------------------------------------------------------------------
+
+
+def _bicycle_held(steer: Tensor, throttle: Tensor, brake: Tensor, p: dict) -> tuple:
+    """The terms of ``kinematic_bicycle_rhs`` that do not depend on the state: over the GVM's
+    rollout the actuators and the car's parameters are held, so they are computed once."""
+    tan_d = torch.tan(steer)
+    beta = torch.atan(0.5 * tan_d)
+    drag = (0.5 * RHO_AIR_KG_M3) * p["drag_coef"] * p["frontal_area_m2"]  # f_drag = drag * v * v
+    return (tan_d, beta, torch.cos(beta), p["wheelbase_m"], drag, p["mass_kg"], throttle_to_accel(throttle),
+            brake * p["max_brake_decel_m_s2"])
+
+
+def _bicycle_fwd(X: Tensor, held: tuple) -> tuple[Tensor, tuple, tuple]:
+    """``kinematic_bicycle_derivative(X, steer, throttle, p, brake)`` (``kinematic_bicycle_rhs``'s
+    ops in its order, so the same numbers; ``_HandHead`` checks) with the held terms of
+    ``_bicycle_held``: (f [..., 4], its components, what ``_bicycle_bwd`` needs)."""
+    theta, v = X[..., 2], X[..., 3]
+    tan_d, beta, cos_b, L, drag, mass, accel, brake = held
+    hdg = theta + beta
+    cos_h, sin_h = torch.cos(hdg), torch.sin(hdg)
+    fc = (v * cos_h, v * sin_h, v * tan_d * cos_b / L, accel - drag * v * v / mass - brake)
+    return torch.stack(fc, dim=-1), fc, (v, cos_h, sin_h, fc[0], fc[1])
+
+
+class _BicycleBwdHeld:
+    """The state-free factors of ``_bicycle_bwd`` (computed once per rollout)."""
+
+    def __init__(self, held: tuple):
+        tan_d, beta, cos_b, L, drag, mass, _, _ = held
+        self.tan_d, self.cos_b, self.L, self.mass = tan_d, cos_b, L, mass
+        self.sin_b = torch.sin(beta)
+        self.d_theta_dot_dv = tan_d * cos_b / L
+        self.two_drag = 2.0 * drag
+        self.d_beta_d_tan = 0.5 / (1.0 + (0.5 * tan_d) ** 2)
+        self.d_tan_d_steer = 1.0 + tan_d * tan_d
+
+
+def _bicycle_bwd(saved: tuple, df: Sequence[Tensor], k: _BicycleBwdHeld) -> tuple[Tensor, Tensor, Tensor]:
+    """(d theta, d v, d steer) from the components of d f (x and y do not enter the prior)."""
+    v, cos_h, sin_h, fx, fy = saved
+    df0, df1, df2, df3 = df
+    d_hdg = fx * df1 - fy * df0  # d/dh (v cos h, v sin h) = (-v sin h, v cos h)
+    dv = cos_h * df0 + sin_h * df1 + k.d_theta_dot_dv * df2 - k.two_drag * v / k.mass * df3
+    d_beta = d_hdg - v * k.tan_d * k.sin_b / k.L * df2
+    d_tan = v * k.cos_b / k.L * df2 + d_beta * k.d_beta_d_tan
+    return d_hdg, dv, d_tan * k.d_tan_d_steer
+
+
+class _Correction:
+    """The GVM's correction (Gamma, b; float64) held over a rollout, applied as the model's
+    ``GraphVehicleModel.apply_correction`` (its ops in its order, element by element; ``_HandHead`` checks)
+    and differentiated by hand. The body frame works on the components (Gamma's and b's taken once
+    per rollout, not at every step)."""
+
+    def __init__(self, frame: str, g: Tensor, b: Tensor | None):
+        self.frame, self.g, self.b = frame, g, b
+        if frame == "body":
+            self.gc = g.unbind(-1)
+            self.bc = None if b is None else b.unbind(-1)
+
+    def fwd(self, f: Tensor, fc: Sequence[Tensor], theta: Tensor) -> tuple[Tensor, tuple]:
+        """chi [..., 4] from the prior's f (and its components ``fc``) at heading theta, and what
+        ``bwd`` needs."""
+        if self.frame == "global":
+            chi = self.g * f
+            return (chi if self.b is None else chi + self.b), (f, None)
+        g0, g1, g2, g3 = self.gc
+        fx, fy, fth, fv = fc
+        c, s = torch.cos(theta), torch.sin(theta)
+        lon0 = c * fx + s * fy
+        lat0 = -s * fx + c * fy
+        r_th, r_v = g2 * fth, g3 * fv
+        lon, lat = g0 * lon0, g1 * lat0
+        if self.bc is not None:
+            b0, b1, b2, b3 = self.bc
+            lon, lat, r_th, r_v = lon + b0, lat + b1, r_th + b2, r_v + b3
+        chi = torch.stack([c * lon - s * lat, s * lon + c * lat, r_th, r_v], dim=-1)
+        return chi, (fc, (c, s, lon0, lat0, lon, lat))
+
+    def bwd(self, saved: tuple, dchi: Tensor, need_inputs: bool
+            ) -> tuple[Tensor, Tensor, tuple | None, Tensor | None]:
+        """(d g, d b, the components of d f, d theta) from d chi (d b = the gradient of the bias,
+        whether the model has one or not; d f, d theta only with ``need_inputs``, d theta None in
+        the global frame)."""
+        fc, body = saved
+        if body is None:
+            f = fc
+            return dchi * f, dchi, ((dchi * self.g).unbind(-1) if need_inputs else None), None
+        fx, fy, fth, fv = fc
+        c, s, lon0, lat0, lon, lat = body
+        dcx, dcy, dc_th, dc_v = dchi.unbind(-1)
+        dlon = c * dcx + s * dcy
+        dlat = c * dcy - s * dcx
+        dg = torch.stack([dlon * lon0, dlat * lat0, dc_th * fth, dc_v * fv], dim=-1)
+        db = torch.stack([dlon, dlat, dc_th, dc_v], dim=-1)
+        if not need_inputs:
+            return dg, db, None, None
+        g0, g1, g2, g3 = self.gc
+        dlon0, dlat0 = dlon * g0, dlat * g1
+        df = (c * dlon0 - s * dlat0, s * dlon0 + c * dlat0, dc_th * g2, dc_v * g3)
+        dc = dlon0 * fx + dlat0 * fy + dcx * lon + dcy * lat
+        ds = dlon0 * fy - dlat0 * fx + dcy * lon - dcx * lat
+        return dg, db, df, c * ds - s * dc
+
+
+class _HandHead:
+    """The GVM's head after MLP_m -- Gamma = 1 + out, b, the model's ``apply_correction`` (its ``frame``),
+    ``steps`` Euler steps of the bicycle prior with the actuators and the correction held -- and
+    its backward by hand, for the GVM's ``"global"`` and ``"body"`` frames.
+
+    Why by hand: autograd's engine costs a few microseconds per node, and this head is ~100 tiny
+    float64 ops per step (about a third of an online step at batch 1). The forward is the same ops
+    as the model's (checked bit for bit once, at construction, against ``kinematic_bicycle_derivative``
+    and the model's ``apply_correction``); the backward is the chain rule of those ops (the same maths;
+    float64 sums in another order than autograd's, then cast to float32 like autograd's). A model
+    whose ``apply_correction`` or prior differs (``supported`` False) keeps autograd (``_Engine``)."""
+
+    def __init__(self, gvm_plan: "NetPlan"):
+        self.gp = gvm_plan
+        self.frame = gvm_plan.frame
+        self.supported = gvm_plan.standard_apply and self.frame in ("global", "body") and self._same_as_model()
+
+    def _same_as_model(self) -> bool:
+        gen = torch.Generator().manual_seed(0)
+        r = lambda *s: torch.randn(*s, generator=gen, dtype=_F64)  # noqa: E731
+        X, g, b = r(3, 2, 4), 1.0 + 0.1 * r(3, 2, 4), r(3, 2, 4)
+        steer, thr, brk = 0.3 * r(3, 2), r(3, 2).abs(), r(3, 2).abs()
+        p = {k: 1.0 + r(3, 2).abs() for k in _BICYCLE_KEYS}
+        f, fc, _ = _bicycle_fwd(X, _bicycle_held(steer, thr, brk, p))
+        if not torch.equal(f, kinematic_bicycle_derivative(X, steer, thr, p, brk)):
+            return False
+        return all(torch.equal(_Correction(self.frame, g, bb).fwd(f, fc, X[..., 2])[0],
+                               self.gp.apply(g, bb, f, X[..., 2])) for bb in (None, b))
+
+    def fwd(self, out: Tensor, state: Tensor, steer: Tensor, throttle: Tensor, brake: Tensor, params: dict,
+            t_s: float, steps: int = 1) -> tuple[Tensor, Tensor, tuple]:
+        """(X_hat [E, R, 4] in state's dtype, f_bicycle at X_k, what ``bwd`` needs) from MLP_m's
+        output ``out [E, R, 4 | 8]`` (``_Engine.gvm_head``'s numbers); ``t_s`` in s."""
+        dt = state.dtype
+        gamma = 1.0 + out[..., :4]
+        steer, throttle, brake = steer.to(dt), throttle.to(dt), brake.to(dt)
+        g = gamma.to(dt)
+        b = out[..., 4:].to(dt) if self.gp.bias else None
+        held = _bicycle_held(steer, throttle, brake, params)
+        corr = _Correction(self.frame, g, b)
+        Xk, saved, f0 = state, [], None
+        for _ in range(int(steps)):
+            f, fc, s_b = _bicycle_fwd(Xk, held)
+            f0 = f if f0 is None else f0
+            chi, s_a = corr.fwd(f, fc, Xk[..., 2])
+            saved.append((s_b, s_a))
+            Xk = Xk + chi * t_s
+        return Xk, f0, (corr, held, float(t_s), saved)
+
+    def bwd(self, saved: tuple, d_X: Tensor, need_steer: bool) -> tuple[Tensor, Tensor | None]:
+        """(d out [E, R, 4 | 8] float32, d steer [E, R] float64 or None) from d X_hat ``[E, R, 4]``."""
+        corr, held, t_s, steps = saved
+        dg = db = d_steer = None
+        k = _BicycleBwdHeld(held) if need_steer or len(steps) > 1 else None
+        lam = d_X  # d loss / d X_{j+1}
+        for j in reversed(range(len(steps))):
+            s_b, s_a = steps[j]
+            dchi = lam * t_s
+            chain = j > 0  # X_j is itself a prediction: its theta and v carry the gradient back
+            dg_j, db_j, df, d_theta_apply = corr.bwd(s_a, dchi, need_steer or chain)
+            dg = dg_j if dg is None else dg + dg_j
+            db = db_j if db is None else db + db_j
+            if df is None:
+                continue
+            d_theta, dv, ds = _bicycle_bwd(s_b, df, k)
+            d_steer = ds if d_steer is None else d_steer + ds
+            if chain:
+                if d_theta_apply is not None:
+                    d_theta = d_theta + d_theta_apply
+                zero = torch.zeros_like(dv)
+                lam = lam + torch.stack([zero, zero, d_theta, dv], dim=-1)
+        d_out = torch.cat([dg, db], dim=-1) if self.gp.bias else dg
+        return d_out.to(_F32), (d_steer if need_steer else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,28 +809,35 @@ def adam_step_(p: Tensor, g: Tensor, st: _AdamState, mask: Sequence[bool] | None
             denom = (st.v.sqrt() / bc2_sqrt).add_(_EPS)
             p.addcdiv_(st.m, denom, value=-step_size)
         else:
-            sel = torch.tensor(on).view(E, 1)
-            m_new = st.m.lerp(g, 1 - _BETA1)
-            v_new = st.v.mul(_BETA2).addcmul_(g, g, value=1 - _BETA2)
-            neg_ss = torch.tensor([-(lr / (1 - _BETA1 ** s)) if o else 0.0 for s, o in zip(steps, on)],
-                                  dtype=_F64).to(p.dtype).view(E, 1)
-            bc2s = torch.tensor([(1 - _BETA2 ** s) ** 0.5 if o else 1.0 for s, o in zip(steps, on)],
-                                dtype=_F64).to(p.dtype).view(E, 1)
-            denom = (v_new.sqrt() / bc2s).add_(_EPS)
-            p.copy_(torch.where(sel, p + (neg_ss * m_new) / denom, p))
-            st.m.copy_(torch.where(sel, m_new, st.m))
-            st.v.copy_(torch.where(sel, v_new, st.v))
+            neg_ss = torch.tensor([-(lr / (1 - _BETA1 ** s)) if o else 0.0 for s, o in zip(steps, on)], dtype=_F64)
+            bc2s = torch.tensor([(1 - _BETA2 ** s) ** 0.5 if o else 1.0 for s, o in zip(steps, on)], dtype=_F64)
+            _adam_where_(p, g, st.m, st.v, neg_ss, bc2s, torch.tensor(on))
     st.steps = steps
+
+
+def _adam_where_(p: Tensor, g: Tensor, m: Tensor, v: Tensor, neg_step_size: Tensor, bc2_sqrt: Tensor,
+                 on: Tensor) -> None:
+    """Adam's step (the formula of torch's, ``addcdiv``'s order) on the learners ``on [E]`` of
+    ``p, m, v [E, P]``, the others' entries kept exactly; ``neg_step_size = -lr / (1 - beta1^t)``
+    and ``bc2_sqrt = sqrt(1 - beta2^t)`` per learner ``[E]`` (float64, cast like python scalars)."""
+    E = p.shape[0]
+    sel = on.view(E, 1)
+    m_new = m.lerp(g, 1 - _BETA1)
+    v_new = v.mul(_BETA2).addcmul_(g, g, value=1 - _BETA2)
+    denom = (v_new.sqrt() / bc2_sqrt.to(p.dtype).view(E, 1)).add_(_EPS)
+    p.copy_(torch.where(sel, p + (neg_step_size.to(p.dtype).view(E, 1) * m_new) / denom, p))
+    m.copy_(torch.where(sel, m_new, m))
+    v.copy_(torch.where(sel, v_new, v))
 
 
 class _Engine:
     """One online step (GVM step, then GLC step through the updated GVM) for E learners.
 
-    ``manual=True`` (default): the networks run without an autograd graph and are differentiated by
-    hand (``FusedG2OLayout.backward``, ``NetPlan.mlp_bwd``); autograd only differentiates the small
-    head after the networks (Gamma, b -> the GVM rollout -> the loss), so the model's own ``_apply``
-    (its ``frame``) and the losses stay the ones of objectives.py. ``manual=False``: autograd
-    through everything (the reference for the tests; the same numbers to float rounding).
+    ``manual=True`` (default): no autograd graph; the networks (``FusedG2OLayout.backward``,
+    ``NetPlan.mlp_bwd``) and the head after them (``_HandHead``) are differentiated by hand
+    (``_step_by_hand``); where ``_HandHead`` does not mirror the GVM's head, autograd differentiates
+    the head only, through the model's own ``apply_correction`` (``_step_autograd_head``). ``manual=False``:
+    autograd through everything (the reference for the tests; the same numbers to float rounding).
     """
 
     def __init__(self, gvm_plan: NetPlan, glc_plan: NetPlan, glc_spec, t_s: float, *, error: str, desired: str,
@@ -464,12 +853,24 @@ class _Engine:
         self.horizon_steps = int(horizon_steps)
         self.manual = bool(manual)
         self.t_act = gvm_plan.fz.types.index("actuator")
+        self.inputs = _GraphInputs(gvm_plan, glc_plan, glc_spec)
+        #: the head after the networks by hand (else autograd differentiates it)
+        self.head = _HandHead(gvm_plan)
         #: parameters (and Adam's moments) kept in the fused layout (``NetPlan.to_fused``): blocks are
-        #: views, no gather; False: module order (``OnlineGLCLearner``'s aliased parameters)
+        #: views, no gather; False: module order (gathered into blocks at every use)
         self.fused_storage = False
+        self._views: dict[int, tuple[Tensor, dict[str, Tensor]]] = {}  # ``keep_views``
 
     def _blocks(self, plan: NetPlan, flat: Tensor) -> dict[str, Tensor]:
-        return plan.split(flat) if self.fused_storage else plan.blocks(flat)
+        if self.fused_storage:
+            hit = self._views.get(id(flat))
+            return hit[1] if hit is not None and hit[0] is flat else plan.split(flat)
+        return plan.blocks(flat)
+
+    def keep_views(self, plan: NetPlan, storage: Tensor) -> None:
+        """Make the block views of a fused-layout ``storage`` that lives as long as its learner (its
+        values change in place, the tensor is never replaced) once, instead of at every use."""
+        self._views[id(storage)] = (storage, plan.split(storage))
 
     def _grad(self, plan: NetPlan, grads: dict[str, Tensor], E: int) -> Tensor:
         return plan.grad_fused(grads, E) if self.fused_storage else plan.grad_flat_dict(grads, E)
@@ -534,7 +935,7 @@ class _Engine:
     def gvm_head(self, out: Tensor, state: Tensor, steer: Tensor, throttle: Tensor, brake: Tensor, params: dict,
                  steps: int = 1) -> tuple[Tensor, Tensor]:
         """(X_hat [E, R, 4] float64, f_bicycle at X_k) from MLP_m's output: ``GraphVehicleModel.forward``
-        after its networks (Gamma = 1 + out, b, the model's ``_apply``, ``steps`` Euler steps with the
+        after its networks (Gamma = 1 + out, b, the model's ``apply_correction``, ``steps`` Euler steps with the
         actuators and the correction held)."""
         gp = self.gp
         gamma = 1.0 + out[..., :4]
@@ -573,6 +974,175 @@ class _Engine:
     def step(self, rows: _Rows, gvm_flat: Tensor, glc_flat: Tensor, gvm_adam: _AdamState, glc_adam: _AdamState, *,
              lr_gvm: float, lr_glc: float, gvm_epsilon: Tensor | float, train_gvm: bool, train_glc: bool,
              ) -> dict[str, Any]:
+        """One online step of every learner on its rows; per-learner tensors [E] and the wall times."""
+        kw = dict(lr_gvm=lr_gvm, lr_glc=lr_glc, gvm_epsilon=gvm_epsilon, train_gvm=train_gvm, train_glc=train_glc)
+        if self.manual and self.head.supported:
+            return self._step_by_hand(rows, gvm_flat, glc_flat, gvm_adam, glc_adam, **kw)
+        return self._step_autograd_head(rows, gvm_flat, glc_flat, gvm_adam, glc_adam, **kw)
+
+    @staticmethod
+    def _result(loss_m, loss_c, rmse, prior_rmse, pos_err, steer_mean, stepped_m, stepped_c, n_m, n_c, t0, t1, t2):
+        return {
+            "loss_gvm": loss_m, "loss_glc": loss_c,
+            "gvm_position_rmse_m": rmse, "prior_position_rmse_m": prior_rmse,
+            "glc_position_error_m": pos_err, "glc_steer_mean_rad": steer_mean,
+            "gvm_updated": stepped_m if isinstance(stepped_m, Tensor) else torch.tensor(stepped_m),
+            "glc_updated": stepped_c if isinstance(stepped_c, Tensor) else torch.tensor(stepped_c),
+            "num_valid_gvm": n_m, "num_valid_glc": n_c,
+            "gvm_update_ms": 1e3 * (t1 - t0), "glc_update_ms": 1e3 * (t2 - t1),
+        }
+
+    @staticmethod
+    def _gvm_stats(e: Tensor, okm: Tensor, n_m: Tensor, Xs: Tensor, Xn: Tensor, f: Tensor, t_s: float,
+                   gvm_epsilon: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
+        """(one-step position RMSE [E], the bare prior's [E], the gate [E] bool) of the GVM step."""
+        okf = okm.to(_F64)
+        nm = n_m.to(_F64)
+        rmse = torch.sqrt(((e[..., :2] ** 2).sum(-1) * okf).sum(1) / nm).to(_F32)  # NaN when n = 0
+        prior = Xs + f * t_s
+        ep = Xn[..., :2] - prior[..., :2]
+        prior_rmse = torch.sqrt(((ep ** 2).sum(-1) * okf).sum(1) / nm).to(_F32)
+        gate = (n_m > 0) & (rmse.to(_F64) > gvm_epsilon)
+        return rmse, prior_rmse, gate
+
+    # -------------------------------------------------------------- the losses by hand
+    def gvm_loss(self, blocks: dict, Xm: Tensor, Em: Tensor | None, rows: _Rows, ok: Tensor | None, n: Tensor
+                 ) -> tuple[Tensor, Tensor, Tensor, tuple]:
+        """GVMLoss per learner on G_m ``Xm``: (loss [E] float32, e [E, R, 4] float64, f_bicycle at X_k,
+        what ``gvm_grad`` needs). ``ok`` [E, R]: the valid rows (None: all), ``n`` [E] their count."""
+        out, net = self.gvm_out(blocks, Xm, Em, keep=True)
+        X_hat, f, head = self.head.fwd(out, rows.er(rows.X), rows.er(rows.steer), rows.er(rows.throttle),
+                                       rows.er(rows.brake), rows.bicycle_params(), self.t_s)
+        e = rows.er(rows.X_next) - X_hat
+        e = torch.cat([e[..., :2], wrap_angle_t(e[..., 2:3]), e[..., 3:]], dim=-1)
+        e32 = e.to(_F32)
+        sl = _smooth_l1(e32)
+        if ok is not None:
+            sl = torch.where(ok.unsqueeze(-1), sl, torch.zeros((), dtype=_F32))
+        den = (4 * n.clamp_min(1)).to(_F32)
+        return sl.sum((1, 2)) / den, e, f, (net, head, e32, den, ok)
+
+    def gvm_grad(self, saved: tuple) -> Tensor:
+        """d loss / d the GVM's storage ``[E, P]`` (the sum of the learners' losses)."""
+        net, head, e32, den, ok = saved
+        E = den.shape[0]
+        d_sl = (1.0 / den).view(E, 1, 1).expand_as(e32)
+        if ok is not None:
+            d_sl = torch.where(ok.unsqueeze(-1), d_sl, torch.zeros((), dtype=_F32))
+        # e = X_{k+1} - X_hat (the heading wrap's derivative is 1)
+        d_out, _ = self.head.bwd(head, -_smooth_l1_bwd(d_sl, e32).to(_F64), need_steer=False)
+        return self._grad(self.gp, self.gvm_bwd(net, d_out, need_dX=False, need_params=True)[1], E)
+
+    def glc_loss(self, gvm_blocks: dict, delta: Tensor, wheels: Tensor, Eg: Tensor | None, rows: _Rows,
+                 ok: Tensor | None, n: Tensor) -> tuple[Tensor, Tensor, tuple]:
+        """GLCLoss per learner for delta [E, R] float32 (the GLC's output on G_c), through the GVM with
+        ``gvm_blocks`` on G_m (``wheels``: its wheel nodes, ``Eg`` its edges): (loss [E] float32,
+        e_c [E, R, 1 | 2] float32, what ``glc_grad`` needs)."""
+        delta64 = delta.to(_F64)
+        Xg = self.inputs.gvm_nodes(wheels, delta64.reshape(-1), rows.throttle)
+        out, net = self.gvm_out(gvm_blocks, Xg, Eg, keep=True)
+        X_hat, _, head = self.head.fwd(out, rows.er(rows.X), delta64, rows.er(rows.throttle), rows.er(rows.brake),
+                                       rows.bicycle_params(), self.t_s, self.horizon_steps)
+        des = rows.er(rows.desired)
+        ec = des[..., :2] - X_hat[..., :2]
+        normal = None
+        if self.error == "lateral":
+            psi = des[..., 2]
+            normal = (-torch.sin(psi), torch.cos(psi))  # the path normal at Y_d
+            ec = (normal[0] * ec[..., 0] + normal[1] * ec[..., 1]).unsqueeze(-1)
+        ec32 = ec.to(_F32)
+        slc = _smooth_l1(ec32)
+        if ok is not None:
+            slc = torch.where(ok.unsqueeze(-1), slc, torch.zeros((), dtype=_F32))
+        nc1 = n.clamp_min(1).to(_F32)
+        den = ec32.shape[-1] * nc1
+        loss = slc.sum((1, 2)) / den
+        rate32 = None
+        if self.rate_weight > 0.0:
+            rate32 = ((delta64 - rows.er(rows.prev_steer)) / self.t_s).to(_F32)
+            slr = _smooth_l1(rate32)
+            if ok is not None:
+                slr = torch.where(ok, slr, torch.zeros((), dtype=_F32))
+            loss = loss + self.rate_weight * (slr.sum(1) / nc1)
+        return loss, ec32, (net, head, ec32, den, nc1, normal, rate32, ok)
+
+    def glc_grad(self, saved: tuple, glc_cache: tuple) -> Tensor:
+        """d loss / d the GLC's storage ``[E, P]``; ``glc_cache``: ``glc_fwd``'s (the GLC's forward)."""
+        net, head, ec32, den, nc1, normal, rate32, ok = saved
+        E = den.shape[0]
+        d_slc = (1.0 / den).view(E, 1, 1).expand_as(ec32)
+        if ok is not None:
+            d_slc = torch.where(ok.unsqueeze(-1), d_slc, torch.zeros((), dtype=_F32))
+        d_ec = _smooth_l1_bwd(d_slc, ec32).to(_F64)
+        if normal is not None:
+            d_ec = torch.stack([normal[0] * d_ec[..., 0], normal[1] * d_ec[..., 0]], dim=-1)
+        d_out, d_delta = self.head.bwd(head, F.pad(-d_ec, (0, 2)), need_steer=True)  # d X_hat: x, y only
+        if rate32 is not None:
+            d_slr = (torch.full_like(nc1, self.rate_weight) / nc1).view(E, 1).expand_as(rate32)
+            if ok is not None:
+                d_slr = torch.where(ok, d_slr, torch.zeros((), dtype=_F32))
+            d_delta = d_delta + _smooth_l1_bwd(d_slr, rate32).to(_F64) / self.t_s
+        dX, _ = self.gvm_bwd(net, d_out, need_dX=True, need_params=False)
+        d_steer = dX[:, :, self.t_act, 0, 0].to(_F64)  # the steer actuator node
+        return self._grad(self.cp, self.glc_bwd(glc_cache, (d_delta + d_steer).to(_F32)), E)
+
+    def _step_by_hand(self, rows: _Rows, gvm_flat: Tensor, glc_flat: Tensor, gvm_adam: _AdamState,
+                      glc_adam: _AdamState, *, lr_gvm: float, lr_glc: float, gvm_epsilon: Tensor | float,
+                      train_gvm: bool, train_glc: bool) -> dict[str, Any]:
+        """``step`` without autograd: networks and head differentiated by hand (``_HandHead``)."""
+        E, R = rows.E, rows.R
+        gi = self.inputs
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            ok_m, ok_c = rows.valid("gvm"), rows.valid("glc")
+            all_m, all_c = (bool(x) for x in torch.stack([ok_m.all(), ok_c.all()]).tolist())
+            cache = rows.cache if all_c else None  # the policy's G_c and GLC forward of this observation
+            # ---- GVM: e_m = X_{k+1} - X_hat_{k+1}
+            rm = rows if all_m else rows.sanitized(ok_m)
+            okm = ok_m.view(E, R)
+            n_m = okm.sum(1)  # [E]
+            wheels_m = gi.wheel_nodes(rm, cache if rm is rows else None)
+            Xm = gi.gvm_nodes(wheels_m, rm.steer, rm.throttle, rm)
+            Em = gi.edges("gvm", rm, self.t_s)
+            loss_m, e, f, saved_m = self.gvm_loss(self._blocks(self.gp, gvm_flat), Xm, Em, rm,
+                                                  None if all_m else okm, n_m)
+            rmse, prior_rmse, gate = self._gvm_stats(e, okm, n_m, rm.er(rm.X), rm.er(rm.X_next), f, self.t_s,
+                                                     gvm_epsilon)
+            stepped_m = [bool(x) for x in gate.tolist()] if train_gvm else [False] * E
+            if any(stepped_m):
+                adam_step_(gvm_flat, self.gvm_grad(saved_m), gvm_adam, None if all(stepped_m) else stepped_m, lr_gvm)
+            t1 = time.perf_counter()
+            # ---- GLC: e_c = Y_d - D X_hat_{k+1}(GLC(G_c), updated GVM with its weights detached)
+            rc = rows if all_c else rows.sanitized(ok_c)
+            okc = ok_c.view(E, R)
+            n_c = okc.sum(1)
+            if cache is not None:
+                delta, cache_c = cache.delta, cache.aux
+            else:
+                Xc, Ec = gi.glc_nodes(rc), gi.edges("glc", rc, self.t_s)
+                delta, cache_c = self.glc_fwd(self._blocks(self.cp, glc_flat), Xc, Ec)  # [E, R] float32
+            if rc is rm:  # same rows: G_m's wheel nodes and edges are those of the GVM step
+                wheels_c, Eg = wheels_m, Em
+            else:
+                wheels_c, Eg = gi.wheel_nodes(rc, cache if rc is rows else None), gi.edges("gvm", rc, self.t_s)
+            loss_c, ec32, saved_c = self.glc_loss(self._blocks(self.gp, gvm_flat), delta, wheels_c, Eg, rc,
+                                                  None if all_c else okc, n_c)
+            stepped_c = [bool(x) for x in (n_c > 0).tolist()] if train_glc else [False] * E
+            if any(stepped_c):
+                adam_step_(glc_flat, self.glc_grad(saved_c, cache_c), glc_adam,
+                           None if all(stepped_c) else stepped_c, lr_glc)
+            okcf = okc.to(_F32)
+            ncf = n_c.to(_F32)
+            pos_err = (ec32.norm(dim=-1) * okcf).sum(1) / ncf
+            steer_mean = (delta * okcf).sum(1) / ncf
+        t2 = time.perf_counter()
+        return self._result(loss_m, loss_c, rmse, prior_rmse, pos_err, steer_mean, stepped_m, stepped_c, n_m, n_c,
+                            t0, t1, t2)
+
+    def _step_autograd_head(self, rows: _Rows, gvm_flat: Tensor, glc_flat: Tensor, gvm_adam: _AdamState,
+                            glc_adam: _AdamState, *, lr_gvm: float, lr_glc: float, gvm_epsilon: Tensor | float,
+                            train_gvm: bool, train_glc: bool) -> dict[str, Any]:
+        """``step`` with autograd through the head (``manual``) or everything (``manual=False``)."""
         E, R = rows.E, rows.R
         manual = self.manual
         t0 = time.perf_counter()
@@ -709,6 +1279,274 @@ class _Engine:
 
 
 # ----------------------------------------------------------------------------------------------
+# The online step and the policy's forward as torch.compile graphs (opt-in)
+# ----------------------------------------------------------------------------------------------
+
+#: the transition entries ``_Rows`` reads (``_read_batch``), key paths in a fixed order
+_ROW_PATHS: tuple = (
+    "pose", "speed_m_s", "wheels_sd_m", "heading_error_rad", "prev_steer_cmd_rad", "lateral_error_m", "progress_s_m",
+    "desired", "steer_cmd_rad", "throttle", "brake", *(("params", k) for k in (*_Obs.GEOMETRY, *_BICYCLE_KEYS[1:])),
+    ("next", "pose"), ("next", "speed_m_s"))
+#: where the geometry entries are in ``_ROW_PATHS``
+_GEOMETRY_AT = {k: _ROW_PATHS.index(("params", k)) for k in _Obs.GEOMETRY}
+#: the policy's inputs (``GLC_IN_KEYS`` by their last name) in ``_GLCPolicyModule``'s order
+_POLICY_NAMES = tuple(k if isinstance(k, str) else k[-1] for k in GLC_IN_KEYS)
+
+
+def _read_batch(batch: TensorDictBase, desired_mode: str) -> tuple[tuple, list[Tensor]]:
+    """The entries of a transition batch ``_Rows`` reads: (their key paths, the tensors, contiguous)
+    -- the compiled step's input (a compiled graph takes tensors, not a TensorDict)."""
+    g = batch.get
+    params, nxt = g("params"), g("next")
+    paths = _ROW_PATHS + (("ref_window",) if desired_mode == "lookahead" else ())
+    out = [(g(k) if isinstance(k, str) else (params if k[0] == "params" else nxt).get(k[1])) for k in paths]
+    mask = batch.get(("collector", "mask"), None)
+    if mask is not None:
+        paths, out = paths + (("collector", "mask"),), out + [mask]
+    return paths, [t.contiguous() for t in out]
+
+
+def _batch_dict(paths: tuple, tensors: Sequence[Tensor]) -> dict:
+    """``_read_batch``'s tensors as the nested dict ``_Rows`` reads."""
+    out: dict[Any, Any] = {"params": {}, "next": {}}
+    for k, t in zip(paths, tensors):
+        if isinstance(k, str):
+            out[k] = t
+        elif k[0] in ("params", "next"):
+            out[k[0]][k[1]] = t
+        else:
+            out[k] = t
+    return out
+
+
+def _compiled_gvm_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[Tensor, ...]:
+    """The GVM step of ``_Engine._step_by_hand`` without data-dependent control flow (always the
+    masked forms; Adam applied where the gate is open): traced into one graph. ``ts``: the batch
+    (``_read_batch``), [row_mask], the GVM's storage, Adam's moments, Adam's bias terms of this
+    step ``[2, E]`` float64 (``_adam_terms``), epsilon [E], [G_m's edges]. Mutates the storage and
+    the moments."""
+    paths, bs, E, has_row_mask, train, has_edges = cfg
+    nb = len(paths)
+    rest = ts[nb:]
+    row_mask = rest.pop(0) if has_row_mask else None
+    gvm_p, gvm_m, gvm_v, terms, eps = rest[:5]
+    Em = rest[5] if has_edges else None
+    rows = _Rows(_batch_dict(paths, ts[:nb]), E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask,
+                 batch_shape=bs)
+    ok = rows.valid("gvm")
+    rm = rows.sanitized(ok)
+    okm = ok.view(E, rows.R)
+    n = okm.sum(1)
+    Xm = eng.inputs.gvm_nodes(eng.inputs.wheel_nodes(rm), rm.steer, rm.throttle)
+    loss, e, f, saved = eng.gvm_loss(eng._blocks(eng.gp, gvm_p), Xm, Em, rm, okm, n)
+    rmse, prior_rmse, gate = eng._gvm_stats(e, okm, n, rm.er(rm.X), rm.er(rm.X_next), f, eng.t_s, eps)
+    gate = gate & train
+    _adam_where_(gvm_p, eng.gvm_grad(saved), gvm_m, gvm_v, terms[0], terms[1], gate)
+    return loss, rmse, prior_rmse, gate, n
+
+
+def _compiled_glc_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[Tensor, ...]:
+    """The GLC step of ``_Engine._step_by_hand`` (G_c and the GLC forward computed here) without
+    data-dependent control flow, through the GVM in the given storage (already updated). ``ts``:
+    the batch, [row_mask], the GVM's storage, the GLC's storage, Adam's moments, Adam's bias terms,
+    [G_m's edges], [G_c's edges]. Mutates the GLC's storage and moments."""
+    paths, bs, E, has_row_mask, train, has_edges = cfg
+    nb = len(paths)
+    rest = ts[nb:]
+    row_mask = rest.pop(0) if has_row_mask else None
+    gvm_p, glc_p, glc_m, glc_v, terms = rest[:5]
+    Em, Ec = (rest[5], rest[6]) if has_edges else (None, None)
+    rows = _Rows(_batch_dict(paths, ts[:nb]), E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask,
+                 batch_shape=bs)
+    ok = rows.valid("glc")
+    rc = rows.sanitized(ok)
+    okc = ok.view(E, rows.R)
+    n = okc.sum(1)
+    Xc = eng.inputs.glc_nodes(rc, check=False)
+    delta, glc_cache = eng.glc_fwd(eng._blocks(eng.cp, glc_p), Xc, Ec)
+    loss, ec32, saved = eng.glc_loss(eng._blocks(eng.gp, gvm_p), delta, eng.inputs.wheel_nodes(rc), Em, rc, okc, n)
+    on = (n > 0) & train
+    _adam_where_(glc_p, eng.glc_grad(saved, glc_cache), glc_m, glc_v, terms[0], terms[1], on)
+    okcf = okc.to(_F32)
+    ncf = n.to(_F32)
+    pos_err = (ec32.norm(dim=-1) * okcf).sum(1) / ncf
+    steer_mean = (delta * okcf).sum(1) / ncf
+    return loss, pos_err, steer_mean, on, n
+
+
+def _compiled_policy(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[Tensor]:
+    """delta [E, R] float32 of the GLC in the given storage on the policy's inputs (``_policy_forward``)."""
+    E, desired, t_s, lookahead_steps, has_edges = cfg
+    v = dict(zip(_POLICY_NAMES, ts))
+    glc_p = ts[len(_POLICY_NAMES)]
+    Ec = ts[len(_POLICY_NAMES) + 1] if has_edges else None
+    obs = _Obs.from_values(v, E, desired, t_s, lookahead_steps)
+    return (eng.glc_delta(eng._blocks(eng.cp, glc_p), eng.inputs.glc_nodes(obs, check=False), Ec),)
+
+
+def _adam_terms(steps: Sequence[Sequence[int]], lrs: Sequence[float]) -> Tensor:
+    """``[n_nets, 2, E]`` float64: per network (its learners' step counts, its lr) Adam's
+    ``-lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` at t = step + 1 of each learner, in python
+    doubles as ``adam_step_`` (computed once here: inside a compiled loop the powers would be
+    evaluated per element)."""
+    return torch.tensor([[[-(lr / (1 - _BETA1 ** (s + 1))) for s in st], [(1 - _BETA2 ** (s + 1)) ** 0.5 for s in st]]
+                         for st, lr in zip(steps, lrs)], dtype=_F64)
+
+
+#: inductor options of the compiled step (``CompiledStep``): the C++ wrapper calls the kernels
+#: without a python frame each
+COMPILE_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
+
+
+class CompiledStep:
+    """An ``_Engine``'s online step (two graphs: the GVM step and the GLC step, each with its Adam
+    step) and the policy's GLC forward, compiled by inductor (on CPU it generates C++, so it needs
+    a C++ compiler). Opt-in: ``compile_online_step(learner)`` for an ``OnlineGLCLearner``,
+    ``compile=True`` for ``BatchedOnlineGLCLearner`` / ``BatchedOnlineLearningPolicy.from_learner``.
+
+    Why: at batch 1 an eager step is ~600 tiny ops whose dispatch dominates; compiled they are a
+    few dozen fused C++ loops and small GEMMs per graph. The maths is the eager step's (the same
+    functions, traced), with every data-dependent branch in its masked form (a row or a learner
+    left out contributes exact zeros; a gated Adam step keeps the old entries): results equal the
+    eager engine's to float rounding (inductor fuses and reorders float ops), not bit for bit, and
+    are deterministic on CPU for a given number of threads. The update computes G_c and the GLC
+    forward again instead of reusing the policy's (nothing passes between the graphs).
+
+    How: each function is traced once per input signature with ``make_fx`` (on fake tensors,
+    nothing runs) and compiled with inductor's ``compile_fx`` -- what ``torch.compile`` does after
+    its python frontend, without that frontend's per-call guard evaluation (50-100 us per call on
+    these graphs, a tenth of the step). The signature (shapes and dtypes of the inputs, all made
+    contiguous, and every python setting the trace read: E, t_s, lr, the loss settings...) keys
+    the compiled graphs, so a change traces and compiles again. Compiling happens before anything
+    runs, so a failure (e.g. no C++ compiler) changes nothing: it warns once and the caller runs
+    the eager engine from then on (``failed``). ``compile_s``: seconds spent compiling per graph
+    (inductor caches kernels on disk: a second process compiles faster)."""
+
+    def __init__(self, engine: "_Engine"):
+        self.engine = engine
+        self.failed: BaseException | None = None
+        self.compile_s: dict[str, float] = {}
+        self._graphs: dict[tuple, Any] = {}
+        if not (engine.manual and engine.head.supported):  # the traced step is the by-hand one
+            self._fail(UnsupportedNetwork("the compiled step needs the by-hand head (_HandHead.supported)"))
+
+    def _fail(self, exc: BaseException) -> None:
+        import warnings
+
+        self.failed = exc
+        warnings.warn(f"glc: compiling the online step failed ({type(exc).__name__}: {exc}); running the "
+                      "eager engine instead (the same maths)", RuntimeWarning, stacklevel=4)
+
+    def _graph(self, name: str, fn, cfg: tuple, tensors: list[Tensor], signature: tuple | None = None):
+        """The compiled ``fn(engine, cfg, tensors)`` for this signature (compiled now if new), None
+        if compiling failed. ``signature``: the inputs' shapes and dtypes where the caller knows
+        them cheaper (the batch's; the engine's own tensors follow from E), else computed here."""
+        eng = self.engine
+        if signature is None:
+            signature = tuple([(t.shape, t.dtype) for t in tensors])
+        key = (name, cfg, eng.t_s, eng.error, eng.desired, eng.lookahead_steps, eng.rate_weight, eng.horizon_steps,
+               torch.get_num_threads(), signature)  # inductor's kernels are generated for the thread count
+        g = self._graphs.get(key)
+        if g is not None or self.failed is not None:
+            return g
+        t0 = time.perf_counter()
+        try:
+            from torch._inductor import config as inductor_config
+            from torch._inductor.compile_fx import compile_fx
+            from torch.fx.experimental.proxy_tensor import make_fx
+
+            with torch.no_grad():
+                gm = make_fx(lambda *ts: fn(eng, cfg, list(ts)), tracing_mode="fake",
+                             _allow_non_fake_inputs=True)(*tensors)
+                with inductor_config.patch(COMPILE_OPTIONS):
+                    g = compile_fx(gm, list(tensors))
+        except Exception as exc:  # noqa: BLE001 -- any failure to compile: the eager engine from now on
+            self._fail(exc)
+            return None
+        self._graphs[key] = g
+        self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
+        return g
+
+    def _all_learners(self, E: int) -> Tensor:
+        if getattr(self, "_ones", None) is None or self._ones.shape[0] != E:
+            self._ones = torch.ones(E, dtype=torch.bool)
+        return self._ones
+
+    def _epsilon(self, gvm_epsilon: Tensor | float, E: int) -> Tensor:
+        """The gate's epsilon as ``[E]`` float64 (the last one kept while the value is the same)."""
+        key = (E, float(gvm_epsilon)) if not isinstance(gvm_epsilon, Tensor) else None
+        if key is not None and key == getattr(self, "_eps_key", None):
+            return self._eps
+        eps = torch.as_tensor(gvm_epsilon, dtype=_F64).reshape(-1).expand(E).contiguous()
+        self._eps_key, self._eps = key, eps
+        return eps
+
+    def policy(self, v: dict[str, Tensor], E: int, desired: str, t_s: float, lookahead_steps: float,
+               glc_p: Tensor) -> Tensor | None:
+        """delta [E, R] (``_policy_forward`` compiled), None if compiling failed."""
+        if self.failed is not None:
+            return None
+        eng = self.engine
+        N = v["speed_m_s"].numel()
+        with torch.no_grad():
+            if "glc" not in eng.inputs._checked:  # the one-time comparison with graphs.py, eager
+                eng.inputs.glc_nodes(_Obs.from_values(v, E, desired, t_s, lookahead_steps))
+            Ec = eng.inputs.edges_of("glc", {k: v[k].reshape(N) for k in _Obs.GEOMETRY}, E, N // E, t_s)
+            ts = [v[k].contiguous() for k in _POLICY_NAMES] + [glc_p] + ([] if Ec is None else [Ec])
+            g = self._graph("policy", _compiled_policy,
+                            (E, desired, float(t_s), float(lookahead_steps), Ec is not None), ts)
+            return None if g is None else g(*ts)[0]
+
+    def step(self, batch: TensorDictBase, E: int, gvm_p: Tensor, glc_p: Tensor, gvm_adam: _AdamState,
+             glc_adam: _AdamState, *, lr_gvm: float, lr_glc: float, gvm_epsilon: Tensor | float, train_gvm: bool,
+             train_glc: bool, row_mask: Tensor | None = None) -> dict[str, Any] | None:
+        """``_Engine.step`` on ``batch`` compiled (the same result dict); None if compiling failed
+        (nothing changed: run the eager step)."""
+        if self.failed is not None:
+            return None
+        eng = self.engine
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            paths, bt = _read_batch(batch, eng.desired)
+            bs = tuple(batch.batch_size)
+            N = math.prod(bs)
+            R = N // E
+            geo = {k: bt[_GEOMETRY_AT[k]].reshape(N) for k in _Obs.GEOMETRY}
+            Em, Ec = eng.inputs.edges_of("both", geo, E, R, eng.t_s)
+            if not eng.inputs._checked >= {"glc", "gvm"}:  # the one-time comparison with graphs.py, eager
+                rows = _Rows(batch, E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask)
+                eng.inputs.glc_nodes(rows)
+                eng.inputs.gvm_nodes(eng.inputs.wheel_nodes(rows), rows.steer, rows.throttle, rows)
+            if row_mask is None:  # one graph whether or not some learners sit out (no recompile mid-run)
+                row_mask = self._all_learners(E)
+            extra = [row_mask.reshape(E).to(torch.bool).contiguous()]
+            edges = Em is not None and Ec is not None
+            terms_m, terms_c = _adam_terms((gvm_adam.steps, glc_adam.steps), (lr_gvm, lr_glc)).unbind(0)
+            eps = self._epsilon(gvm_epsilon, E)
+            ts_m = [*bt, *extra, gvm_p, gvm_adam.m, gvm_adam.v, terms_m, eps, *([Em] if edges else [])]
+            ts_c = [*bt, *extra, gvm_p, glc_p, glc_adam.m, glc_adam.v, terms_c, *([Em, Ec] if edges else [])]
+            n_graphs = len(self._graphs)
+            sig = (tuple([(t.shape, t.dtype) for t in bt]), gvm_p.shape, glc_p.shape)
+            g_m = self._graph("gvm_step", _compiled_gvm_phase,
+                              (paths, bs, E, row_mask is not None, bool(train_gvm), edges), ts_m, sig)
+            g_c = self._graph("glc_step", _compiled_glc_phase,
+                              (paths, bs, E, row_mask is not None, bool(train_glc), edges), ts_c, sig)
+            if g_m is None or g_c is None:
+                return None
+            if len(self._graphs) != n_graphs:
+                t0 = time.perf_counter()  # the step's time, not the compile's
+            loss_m, rmse, prior_rmse, gate_m, n_m = g_m(*ts_m)
+            t1 = time.perf_counter()
+            loss_c, pos_err, steer_mean, gate_c, n_c = g_c(*ts_c)
+            flags = torch.cat([gate_m, gate_c]).tolist()
+        gvm_adam.steps = [s + o for s, o in zip(gvm_adam.steps, flags[:E])]
+        glc_adam.steps = [s + o for s, o in zip(glc_adam.steps, flags[E:])]
+        t2 = time.perf_counter()
+        return eng._result(loss_m, loss_c, rmse, prior_rmse, pos_err, steer_mean, gate_m, gate_c, n_m, n_c,
+                           t0, t1, t2)
+
+
+# ----------------------------------------------------------------------------------------------
 # torch.optim.Adam <-> flat state
 # ----------------------------------------------------------------------------------------------
 
@@ -722,7 +1560,7 @@ def _check_adam(opt: torch.optim.Optimizer, params: Sequence[Tensor]) -> dict:
             or g["maximize"] or g.get("decoupled_weight_decay", False) or g.get("differentiable", False)
             or g.get("capturable", False) or isinstance(g["lr"], Tensor)):
         raise UnsupportedNetwork("Adam settings other than the defaults (betas 0.9/0.999, eps 1e-8)")
-    if len(g["params"]) != len(params) or any(a is not b for a, b in zip(g["params"], params)):
+    if len(g["params"]) != len(params) or not all(map(operator.is_, g["params"], params)):
         raise UnsupportedNetwork("optimiser does not hold exactly the network's parameters")
     return g
 
@@ -746,52 +1584,104 @@ def _adam_state_of(opt: torch.optim.Adam, params: Sequence[Tensor]) -> tuple[Ten
     return torch.cat(ms), torch.cat(vs), steps.pop()
 
 
-class _AliasedNet:
-    """A module's parameters as views into one flat ``[1, P]`` tensor, and its torch Adam's state
-    (exp_avg, exp_avg_sq) as views into flat moments: the module, torch's optimiser (``pretrain``,
-    checkpoints) and the flat fast path all read and write the same memory."""
+def _affine_strides(pos: np.ndarray) -> tuple[int, tuple[int, ...]] | None:
+    """(storage offset, strides) such that ``as_strided`` of a 1-D tensor reads ``pos`` (an array of
+    positions in the parameter's shape), None where no (non-negative) strides do."""
+    base = int(pos.reshape(-1)[0])
+    strides = []
+    for i, n in enumerate(pos.shape):
+        unit = [0] * pos.ndim
+        unit[i] = 1 if n > 1 else 0
+        strides.append(int(pos[tuple(unit)]) - base if n > 1 else 1)
+    if any(st < 0 for st in strides):
+        return None
+    grid = np.indices(pos.shape).reshape(pos.ndim, -1)
+    if not np.array_equal(base + np.asarray(strides) @ grid, pos.reshape(-1)):
+        return None
+    return base, tuple(strides)
 
-    def __init__(self, module: nn.Module, opt: torch.optim.Adam):
+
+class _AliasedNet:
+    """A module's parameters as views into one storage tensor ``flat [1, P']``, and its torch Adam's
+    state (exp_avg, exp_avg_sq) as views into moments of the same layout: the module, torch's
+    optimiser (``pretrain``, checkpoints) and the engine all read and write the same memory.
+
+    The layout is the engine's fused one (``NetPlan.to_fused``; ``fused`` True) where every
+    parameter is a strided view of it -- the source / destination / skip weights are transposed
+    slices of a layer's weight block, the rest contiguous runs -- so the engine's blocks are views
+    and its gradient needs no scatter; else (``fused`` False) the modules' ``named_parameters``
+    order, gathered into blocks at every use. The entries of the fused layout that hold no
+    parameter are 0 and stay 0 (their gradient is exactly 0, so Adam keeps them)."""
+
+    def __init__(self, module: nn.Module, opt: torch.optim.Adam, fused: bool = True):
         self.module, self.opt = module, opt
         self.plan = NetPlan(module)
         self.params = list(module.parameters())
-        self.flat = torch.cat([p.detach().reshape(-1) for p in self.params]).view(1, -1).clone()
-        self.slices = [(int(a), int(a) + n) for a, n in zip(self.plan.offsets, self.plan.numels)]
-        for p, (a, b) in zip(self.params, self.slices):
-            p.data = self.flat[0, a:b].view(p.shape)
-        self.ptrs = [p.data_ptr() for p in self.params]
+        flat = torch.cat([p.detach().reshape(-1) for p in self.params]).view(1, -1)
+        views = self.fused_views(self.plan, self.params)
+        self.fused = bool(fused) and views is not None
+        if self.fused:
+            self.flat = self.plan.to_fused(flat).clone()
+            self.layout = [(tuple(p.shape), st, off) for p, (off, st) in zip(self.params, views)]
+        else:
+            self.flat = flat.clone()
+            self.layout = [(tuple(p.shape), tuple(torch.empty(p.shape).stride()), int(a))
+                           for p, a in zip(self.params, self.plan.offsets)]
+        self._alias_params()
         self.m = torch.zeros_like(self.flat)
         self.v = torch.zeros_like(self.flat)
         self.state_obj = None
         self.bind_optimizer()
 
+    @staticmethod
+    def fused_views(plan: NetPlan, params: Sequence[Tensor]) -> list[tuple[int, tuple[int, ...]]] | None:
+        """Every parameter's (offset, strides) in the fused layout, None where one is not a strided view."""
+        inv = plan.inv_index.numpy()
+        views = [_affine_strides(inv[a:a + n].reshape(p.shape)) for p, a, n in zip(params, plan.offsets, plan.numels)]
+        return None if any(v is None for v in views) else views
+
+    def view(self, storage: Tensor, i: int) -> Tensor:
+        """Parameter i's entries of ``storage`` (``flat``, ``m`` or ``v``) in the parameter's shape."""
+        shape, strides, off = self.layout[i]
+        return storage.as_strided(shape, strides, off)
+
+    def _alias_params(self) -> None:
+        for i, p in enumerate(self.params):
+            p.data = self.view(self.flat, i)
+        self.ptrs = [p.data_ptr() for p in self.params]
+
     def bind_optimizer(self) -> None:
         from torch.optim.optimizer import _get_scalar_dtype
 
         m, v, step = _adam_state_of(self.opt, self.params)
-        self.m[0].copy_(m)
-        self.v[0].copy_(v)
+        with torch.no_grad():
+            for i, (mi, vi) in enumerate(zip(m.split(self.plan.numels), v.split(self.plan.numels))):
+                self.view(self.m, i).copy_(mi.view(self.layout[i][0]))
+                self.view(self.v, i).copy_(vi.view(self.layout[i][0]))
         # one step tensor per parameter as torch keeps them, all views of one [n_params] tensor
         self.steps = torch.full((len(self.params),), float(step), dtype=_get_scalar_dtype())
-        for i, (p, (a, b)) in enumerate(zip(self.params, self.slices)):
-            self.opt.state[p] = {"step": self.steps[i], "exp_avg": self.m[0, a:b].view(p.shape),
-                                 "exp_avg_sq": self.v[0, a:b].view(p.shape)}
+        for i, p in enumerate(self.params):
+            self.opt.state[p] = {"step": self.steps[i], "exp_avg": self.view(self.m, i),
+                                 "exp_avg_sq": self.view(self.v, i)}
         self.state_obj = self.opt.state
         self.entries = [self.opt.state[p] for p in self.params]
 
     def ensure(self) -> None:
         """Re-alias what someone replaced (``param.data = ...``, ``opt.load_state_dict``)."""
-        if any(p.data_ptr() != q for p, q in zip(self.params, self.ptrs)):
+        if not self.aliased():
             with torch.no_grad():
-                for p, (a, b) in zip(self.params, self.slices):
-                    self.flat[0, a:b].copy_(p.detach().reshape(-1))
-                    p.data = self.flat[0, a:b].view(p.shape)
-            self.ptrs = [p.data_ptr() for p in self.params]
+                for i, p in enumerate(self.params):
+                    self.view(self.flat, i).copy_(p.detach())
+            self._alias_params()
         st = self.opt.state  # torch's Adam never replaces a parameter's state dict; load_state_dict
         # replaces the whole state; a deep copy has its own (no longer aliased) tensors
         if (st is not self.state_obj or len(st) != len(self.entries)
-                or self.entries[0]["exp_avg"].data_ptr() != self.m.data_ptr()):
+                or self.entries[0]["exp_avg"].untyped_storage().data_ptr() != self.m.untyped_storage().data_ptr()):
             self.bind_optimizer()
+
+    def aliased(self) -> bool:
+        """The module's parameters are still the views of ``flat`` (nobody replaced ``.data``)."""
+        return [p.data_ptr() for p in self.params] == self.ptrs
 
     def adam(self) -> _AdamState:
         s = self.steps.tolist()
@@ -808,12 +1698,23 @@ class _AliasedNet:
 
 class _FastState:
     def __init__(self, learner: OnlineGLCLearner):
-        self.gvm = _AliasedNet(learner.gvm, learner.opt_gvm)
-        self.glc = _AliasedNet(learner.glc, learner.opt_glc)
+        # one engine, one layout: the fused one where both networks' parameters are views of it
+        fused = all(_AliasedNet.fused_views(NetPlan(m), list(m.parameters())) is not None
+                    for m in (learner.gvm, learner.glc))
+        self.gvm = _AliasedNet(learner.gvm, learner.opt_gvm, fused)
+        self.glc = _AliasedNet(learner.glc, learner.opt_glc, fused)
         loss = learner.glc_loss
         self.engine = _Engine(self.gvm.plan, self.glc.plan, learner.glc.spec, learner.t_s, error=loss.error,
                               desired=loss.desired, lookahead_steps=loss.lookahead_steps,
                               rate_weight=loss.rate_weight)
+        self.engine.fused_storage = self.gvm.fused
+        if self.gvm.fused:
+            self.engine.keep_views(self.gvm.plan, self.gvm.flat)
+            self.engine.keep_views(self.glc.plan, self.glc.flat)
+        #: what the last policy call on ``learner.glc`` computed (``fast_policy_forward``)
+        self.policy_cache: _PolicyCache | None = None
+        #: the compiled step and policy forward (``compile_online_step``), None: eager
+        self.compiled: CompiledStep | None = None
 
     def matches(self, learner: OnlineGLCLearner) -> bool:
         """Still the learner's networks and optimisers (``make_glc_learner`` replaces the optimisers
@@ -822,9 +1723,56 @@ class _FastState:
                 and self.gvm.opt is learner.opt_gvm and self.glc.opt is learner.opt_glc)
 
 
+#: GLC module -> (a weak reference to) the fast state of the learner that trains it, so that
+#: ``make_glc_policy``'s call finds that learner's aliased weights (keyed by the module object: a
+#: copy of the module is not registered; weak both ways, so nothing here keeps either alive)
+_FAST_STATES: "weakref.WeakKeyDictionary[nn.Module, weakref.ref]" = weakref.WeakKeyDictionary()
+
+
+def fast_policy_forward(glc: nn.Module, v: dict[str, Tensor], t_s: float, desired: str,
+                        lookahead_steps: float) -> Tensor | None:
+    """``make_glc_policy``'s call (``_GLCPolicyModule``) on the engine of the ``OnlineGLCLearner``
+    that trains ``glc``: delta ``[*batch]`` float32, the same numbers as the module (the same fused
+    G2O and MLP kernels, weights read from the learner's flat storage without a gather), with the
+    forward recorded for that learner's next ``update`` of this observation. None where no learner
+    has run a fast update on ``glc`` yet (the first call of a run) or its parameters are no longer
+    the aliased ones: the caller then runs the module. ``v``: the policy's inputs by their last name."""
+    ref = _FAST_STATES.get(glc)
+    st = None if ref is None else ref()
+    if st is None or st.glc.module is not glc or not st.glc.aliased():
+        return None
+    eng = st.engine
+    if st.compiled is not None:
+        delta = st.compiled.policy(v, 1, desired, t_s, lookahead_steps, st.glc.flat)
+        if delta is not None:
+            return delta.reshape(v["speed_m_s"].shape)
+    with torch.no_grad():
+        obs = _Obs.from_values(v, 1, desired, t_s, lookahead_steps)
+        delta, st.policy_cache = _policy_forward(eng, eng._blocks(st.glc.plan, st.glc.flat), st.glc.flat, obs, True)
+    return delta.reshape(v["speed_m_s"].shape)
+
+
+def compile_online_step(learner: OnlineGLCLearner, enabled: bool = True) -> None:
+    """Opt in (``enabled``) or out of the compiled online step (``CompiledStep``) for ``learner``'s
+    ``update`` and for ``make_glc_policy``'s calls on ``learner.glc``: torch.compile (inductor) of
+    the fast engine, the same maths to float rounding; falls back to the eager engine with a
+    warning where compiling fails. The first update compiles (tens of seconds; its time is in
+    ``learner._fast_state.compiled.compile_s``). Where a config's ``controller.compile`` plugs in:
+    ``envs/builders.py``'s ``_make_glc_lateral``, after ``make_glc_learner``."""
+    learner.__dict__["_compile_online_step"] = bool(enabled)
+    st = learner.__dict__.get("_fast_state")
+    if st is not None and not enabled:
+        st.compiled = None
+
+
+_INFO_KEYS = ("loss_gvm", "loss_glc", "gvm_position_rmse_m", "prior_position_rmse_m", "glc_position_error_m",
+              "gvm_updated", "glc_updated")
+
+
 def fast_online_update(learner: OnlineGLCLearner, batch: TensorDictBase) -> dict[str, Any] | None:
     """``OnlineGLCLearner.update`` on the engine (E = 1); None where it does not apply (the caller
-    then runs the LossModule path)."""
+    then runs the LossModule path). Reuses the forward of the policy call on this observation
+    (``fast_policy_forward``) where there was one."""
     loss = learner.glc_loss
     if not loss.block_gvm_grads or loss.beta != 1.0 or learner.gvm_loss.beta != 1.0:
         return None
@@ -840,15 +1788,25 @@ def fast_online_update(learner: OnlineGLCLearner, batch: TensorDictBase) -> dict
         learner._fast_state = None
         learner.fast = False
         return None
+    ref = _FAST_STATES.get(learner.glc)
+    if ref is None or ref() is not st:
+        _FAST_STATES[learner.glc] = weakref.ref(st)
     eng = st.engine
     eng.t_s, eng.error, eng.desired = float(learner.t_s), loss.error, loss.desired
     eng.lookahead_steps, eng.rate_weight = float(loss.lookahead_steps), float(loss.rate_weight)
     eng.horizon_steps = int(getattr(loss, "horizon_steps", 1))
+    if learner.__dict__.get("_compile_online_step", False) and st.compiled is None:
+        st.compiled = CompiledStep(eng)
     t0 = time.perf_counter()
-    rows = _Rows(batch, 1, loss.desired, learner.t_s, loss.lookahead_steps)
-    out = eng.step(rows, st.gvm.flat, st.glc.flat, a_m, a_c, lr_gvm=lr_gvm, lr_glc=lr_glc,
-                   gvm_epsilon=float(learner.gvm_epsilon), train_gvm=learner.train_gvm, train_glc=learner.train_glc)
-    gvm_stepped, glc_stepped = bool(out["gvm_updated"][0]), bool(out["glc_updated"][0])
+    cache, st.policy_cache = st.policy_cache, None
+    kw = dict(lr_gvm=lr_gvm, lr_glc=lr_glc, gvm_epsilon=float(learner.gvm_epsilon), train_gvm=learner.train_gvm,
+              train_glc=learner.train_glc)
+    out = None if st.compiled is None else st.compiled.step(batch, 1, st.gvm.flat, st.glc.flat, a_m, a_c, **kw)
+    if out is None:
+        rows = _Rows(batch, 1, loss.desired, learner.t_s, loss.lookahead_steps, cache=cache, glc_storage=st.glc.flat)
+        out = eng.step(rows, st.gvm.flat, st.glc.flat, a_m, a_c, **kw)
+    info = {k: float(out[k]) for k in _INFO_KEYS}
+    gvm_stepped, glc_stepped = bool(info.pop("gvm_updated")), bool(info.pop("glc_updated"))
     if gvm_stepped:
         st.gvm.stepped()
         learner.num_gvm_steps += 1
@@ -857,11 +1815,7 @@ def fast_online_update(learner: OnlineGLCLearner, batch: TensorDictBase) -> dict
     learner.num_updates += 1
     total_ms = 1e3 * (time.perf_counter() - t0)
     return {
-        "loss_gvm": float(out["loss_gvm"][0]),
-        "loss_glc": float(out["loss_glc"][0]),
-        "gvm_position_rmse_m": float(out["gvm_position_rmse_m"][0]),
-        "prior_position_rmse_m": float(out["prior_position_rmse_m"][0]),
-        "glc_position_error_m": float(out["glc_position_error_m"][0]),
+        **info,
         "gvm_updated": gvm_stepped,
         "gvm_update_ms": total_ms - out["glc_update_ms"],  # includes reading the batch
         "glc_update_ms": out["glc_update_ms"],
@@ -883,13 +1837,15 @@ class BatchedOnlineGLCLearner:
     GLC step never moves the GVM). Weights: ``gvm_params`` / ``glc_params`` ``[E, P]`` in the
     modules' ``named_parameters`` order (copies; stored in the fused layout), ``adam_state(net)`` its
     Adam moments and step counts, ``learner_modules(e)`` / ``to_learner(e)`` learner e as modules.
+    ``compile``: run the step and the policy's forward compiled (``CompiledStep``; the same maths
+    to float rounding, falls back to the eager engine with a warning where compiling fails).
     """
 
     def __init__(self, gvm: GraphVehicleModel, glc: GraphLateralController, E: int, t_s: float = 0.1, *,
                  lr_gvm: float = 1e-3, lr_glc: float = 1e-3, gvm_epsilon: float | Sequence[float] = 0.0,
                  train_gvm: bool = True, train_glc: bool = True, block_gvm_grads: bool = True,
                  glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
-                 rate_weight: float = 0.0, horizon_steps: int = 1):
+                 rate_weight: float = 0.0, horizon_steps: int = 1, compile: bool = False):
         if E < 1:
             raise ValueError("E must be >= 1")
         if not block_gvm_grads:
@@ -920,6 +1876,8 @@ class BatchedOnlineGLCLearner:
         # glc_params / adam_state() give them in the modules' order
         self._gvm = self.gvm_plan.to_fused(self.gvm_plan.flatten(gvm).unsqueeze(0).repeat(self.E, 1))
         self._glc = self.glc_plan.to_fused(self.glc_plan.flatten(glc).unsqueeze(0).repeat(self.E, 1))
+        self.engine.keep_views(self.gvm_plan, self._gvm)
+        self.engine.keep_views(self.glc_plan, self._glc)
         self.gvm_adam = _AdamState(torch.zeros_like(self._gvm), torch.zeros_like(self._gvm), [0] * self.E)
         self.glc_adam = _AdamState(torch.zeros_like(self._glc), torch.zeros_like(self._glc), [0] * self.E)
         self.num_updates = 0
@@ -929,11 +1887,22 @@ class BatchedOnlineGLCLearner:
         #: the policy records its GLC forward for the update to reuse (set by BatchedOnlineLearningPolicy)
         self.record_policy_graph = False
         self._policy_cache: _PolicyCache | None = None
+        #: the compiled step and policy forward (``CompiledStep``, made at the first use), opt-in
+        self.compile = bool(compile)
+        self.compiled: CompiledStep | None = None
+
+    def _compiled(self) -> "CompiledStep | None":
+        """The compiled step where ``compile`` is on and compiling has not failed, else None."""
+        if not self.compile:
+            return None
+        if self.compiled is None:
+            self.compiled = CompiledStep(self.engine)
+        return None if self.compiled.failed is not None else self.compiled
 
     @classmethod
-    def from_learner(cls, learner: OnlineGLCLearner, E: int) -> "BatchedOnlineGLCLearner":
+    def from_learner(cls, learner: OnlineGLCLearner, E: int, compile: bool = False) -> "BatchedOnlineGLCLearner":
         """E copies of ``learner`` (its current weights, Adam moments and step counts, learning rates,
-        gate and loss settings): each then learns on its own row."""
+        gate and loss settings): each then learns on its own row. ``compile``: see the class."""
         loss = learner.glc_loss
         gp, cp = list(learner.gvm.parameters()), list(learner.glc.parameters())
         lr_gvm = float(_check_adam(learner.opt_gvm, gp)["lr"])
@@ -942,7 +1911,7 @@ class BatchedOnlineGLCLearner:
                   gvm_epsilon=learner.gvm_epsilon, train_gvm=learner.train_gvm, train_glc=learner.train_glc,
                   block_gvm_grads=loss.block_gvm_grads, glc_error=loss.error, desired=loss.desired,
                   lookahead_steps=loss.lookahead_steps, rate_weight=loss.rate_weight,
-                  horizon_steps=int(getattr(loss, "horizon_steps", 1)))
+                  horizon_steps=int(getattr(loss, "horizon_steps", 1)), compile=compile)
         for opt, params, st, plan in ((learner.opt_gvm, gp, out.gvm_adam, out.gvm_plan),
                                       (learner.opt_glc, cp, out.glc_adam, out.glc_plan)):
             m, v, step = _adam_state_of(opt, params)
@@ -1026,11 +1995,17 @@ class BatchedOnlineGLCLearner:
         """
         self._sync_engine()
         cache, self._policy_cache = self._policy_cache, None
-        rows = _Rows(batch, self.E, self.desired, self.t_s, self.lookahead_steps, row_mask, cache)
-        out = self.engine.step(rows, self._gvm, self._glc, self.gvm_adam, self.glc_adam,
-                               lr_gvm=self.lr_gvm, lr_glc=self.lr_glc, gvm_epsilon=self.gvm_epsilon,
-                               train_gvm=self.train_gvm, train_glc=self.train_glc)
-        out["reused_policy_forward"] = rows.cache is not None
+        kw = dict(lr_gvm=self.lr_gvm, lr_glc=self.lr_glc, gvm_epsilon=self.gvm_epsilon, train_gvm=self.train_gvm,
+                  train_glc=self.train_glc)
+        compiled = self._compiled()
+        out = None if compiled is None else compiled.step(batch, self.E, self._gvm, self._glc, self.gvm_adam,
+                                                          self.glc_adam, row_mask=row_mask, **kw)
+        if out is not None:
+            out["reused_policy_forward"] = False
+        else:
+            rows = _Rows(batch, self.E, self.desired, self.t_s, self.lookahead_steps, row_mask, cache, self._glc)
+            out = self.engine.step(rows, self._gvm, self._glc, self.gvm_adam, self.glc_adam, **kw)
+            out["reused_policy_forward"] = rows.cache is not None
         if bool(out["glc_updated"].any()):
             self.glc_version += 1
         self.num_updates += 1
@@ -1042,36 +2017,32 @@ class BatchedOnlineGLCLearner:
         return _batched_delta(self, {k if isinstance(k, str) else k[-1]: td[k] for k in GLC_IN_KEYS})
 
 
+def _policy_forward(eng: _Engine, blocks: dict[str, Tensor], storage: Tensor, obs: _Obs, record: bool
+                    ) -> tuple[Tensor, _PolicyCache | None]:
+    """delta [E, R] float32 of the GLC with ``blocks`` (the weights in ``storage``) on ``obs``, and
+    with ``record`` the ``_PolicyCache`` the update of this observation can reuse (the same numbers:
+    ``glc_fwd`` only keeps its intermediates). Call under no_grad."""
+    X = eng.inputs.glc_nodes(obs)
+    Eall = eng.inputs.edges("glc", obs, obs.t_s)
+    if not (record and eng.manual):
+        return eng.glc_delta(blocks, X, Eall), None
+    delta, aux = eng.glc_fwd(blocks, X, Eall)
+    return delta, _PolicyCache(storage, obs, X, delta, aux)
+
+
 def _batched_delta(learner: BatchedOnlineGLCLearner, v: dict[str, Tensor], record: bool = False) -> Tensor:
-    speed = v["speed_m_s"]
-    N = speed.numel()
-    E = learner.E
-    if N % E:
-        raise ValueError(f"{N} env rows do not split over {E} learners")
-    R = N // E
-    eng = learner.engine
     learner._sync_engine()
-    with torch.no_grad():
-        r = lambda k: v[k].reshape(N, *v[k].shape[speed.dim():])  # noqa: E731
-        vals = {"pose": r("pose"), "speed": r("speed_m_s"), "wheels_sd": r("wheels_sd_m"),
-                "heading_error": r("heading_error_rad"), "prev_steer": r("prev_steer_cmd_rad"),
-                "lateral_error": r("lateral_error_m"), "progress": r("progress_s_m"), "desired_raw": r("desired"),
-                "ref_window": r("ref_window"), "wheelbase_m": r("wheelbase_m"), "track_front_m": r("track_front_m"),
-                "track_rear_m": r("track_rear_m")}
-        he, prog, sp = vals["heading_error"], vals["progress"], vals["speed"]
-        y_d = desired_from_td({"desired": vals["desired_raw"], "ref_window": vals["ref_window"], "progress_s_m": prog,
-                               "speed_m_s": sp}, learner.desired, learner.t_s, learner.lookahead_steps)
-        x, ea = glc_graph_inputs(vals["wheels_sd"], sp, he, vals["prev_steer"], vals["lateral_error"], prog,
-                                 vals["pose"][:, 2] - he, y_d, vals["wheelbase_m"], vals["track_front_m"],
-                                 vals["track_rear_m"], learner.t_s, spec=learner.glc_template.spec, dtype=_F32)
-        cp = learner.glc_plan
-        X, Eall = cp.nodes(x, E, R), cp.edges(ea, E, R)
-        if not (record and eng.manual):
+    compiled = learner._compiled()
+    if compiled is not None:
+        delta = compiled.policy(v, learner.E, learner.desired, learner.t_s, learner.lookahead_steps, learner._glc)
+        if delta is not None:
             learner._policy_cache = None
-            return eng.glc_delta(cp.split(learner._glc), X, Eall).reshape(speed.shape)
-        delta, aux = eng.glc_fwd(cp.split(learner._glc), X, Eall)  # the same numbers, intermediates kept
-    learner._policy_cache = _PolicyCache(learner, learner.glc_version, vals, y_d, delta, aux)
-    return delta.reshape(speed.shape)
+            return delta.reshape(v["speed_m_s"].shape)
+    with torch.no_grad():
+        obs = _Obs.from_values(v, learner.E, learner.desired, learner.t_s, learner.lookahead_steps)
+        delta, learner._policy_cache = _policy_forward(learner.engine, learner.glc_plan.split(learner._glc),
+                                                       learner._glc, obs, record)
+    return delta.reshape(v["speed_m_s"].shape)
 
 
 class _BatchedGLCPolicyModule(nn.Module):
@@ -1121,8 +2092,10 @@ class BatchedOnlineLearningPolicy(TimedModule):
         self._rows_gvm_steps = [0] * learner.E
 
     @classmethod
-    def from_learner(cls, learner: OnlineGLCLearner, E: int, **kw) -> "BatchedOnlineLearningPolicy":
-        b = BatchedOnlineGLCLearner.from_learner(learner, E)
+    def from_learner(cls, learner: OnlineGLCLearner, E: int, compile: bool = False,
+                     **kw) -> "BatchedOnlineLearningPolicy":
+        """E learners from ``learner`` (``BatchedOnlineGLCLearner.from_learner``, ``compile`` there)."""
+        b = BatchedOnlineGLCLearner.from_learner(learner, E, compile=compile)
         return cls(make_batched_glc_policy(b), b, **kw)
 
     def online_update(self, batch: TensorDictBase) -> None:

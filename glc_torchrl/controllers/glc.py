@@ -59,8 +59,8 @@ GLC_VARIANTS: dict[str, dict[str, Any]] = {
                     gvm_bias=False, gvm_frame="global"),
     # ours: smooth desired point H*v*t_s ahead reached by an H-step GVM rollout, steering-rate term,
     # additive GVM bias, GVM correction in the car's frame
-    # (H = 2, weight 3e-3: chosen on full laps of the evaluation tracks, see ARCHITECTURE.md)
-    "improved": dict(error="lateral", desired="lookahead", lookahead_steps=2.0, horizon_steps=2, rate_weight=3.0e-3,
+    # (H = 3, weight 3e-3: chosen on full laps of the evaluation tracks, see ARCHITECTURE.md)
+    "improved": dict(error="lateral", desired="lookahead", lookahead_steps=3.0, horizon_steps=3, rate_weight=3.0e-3,
                      gvm_bias=True, gvm_frame="body"),
 }
 
@@ -134,6 +134,17 @@ class _GLCPolicyModule(nn.Module):
 
     def forward(self, wheels_sd_m, speed_m_s, heading_error_rad, prev_steer_cmd_rad, lateral_error_m, progress_s_m,
                 pose, desired, ref_window, wheelbase_m, track_front_m, track_rear_m) -> Tensor:
+        # Once an OnlineGLCLearner has run a fast update on this GLC: its engine (the same numbers,
+        # a fraction of the time) records the forward for the learner's update of this observation.
+        from glc_torchrl.controllers.batched import fast_policy_forward
+
+        v = {"wheels_sd_m": wheels_sd_m, "speed_m_s": speed_m_s, "heading_error_rad": heading_error_rad,
+             "prev_steer_cmd_rad": prev_steer_cmd_rad, "lateral_error_m": lateral_error_m,
+             "progress_s_m": progress_s_m, "pose": pose, "desired": desired, "ref_window": ref_window,
+             "wheelbase_m": wheelbase_m, "track_front_m": track_front_m, "track_rear_m": track_rear_m}
+        fast = fast_policy_forward(self.glc, v, self.t_s, self.desired, self.lookahead_steps)
+        if fast is not None:
+            return fast.to(speed_m_s.dtype)
         with torch.no_grad():
             ref_heading = pose[..., 2] - heading_error_rad
             y_d = desired_from_td({"desired": desired, "ref_window": ref_window, "progress_s_m": progress_s_m,
@@ -192,7 +203,7 @@ class OnlineGLCLearner:
         self.num_gvm_steps = 0
 
     #: ``update`` runs on the fused engine of ``controllers/batched.py`` (the same maths as the
-    #: LossModules below, to float32 rounding, about 2x faster); False (on an instance): the
+    #: LossModules below, to float32 rounding, about 3x faster); False (on an instance): the
     #: LossModule path. Networks or optimiser settings the engine does not cover fall back.
     fast = True
 
@@ -234,12 +245,11 @@ class OnlineGLCLearner:
         }
 
     def pretrain(self, batch: TensorDictBase, gvm_steps: int = 0, glc_steps: int = 0) -> dict[str, float]:
-        """Offline pre-training (Sec. IV) on recorded transitions: ``gvm_steps`` full-batch Adam
-        steps of the GVM on e_m, then ``glc_steps`` of the GLC on e_c through that GVM.
-
-        Our simplification of the paper's GLC pre-training: the graph G_c is built from the
-        RECORDED states X_k of ``batch`` (e.g. a Stanley lap with a steer dither), not from states
-        X_hat_k rolled out by the GVM. Returns the final losses.
+        """Full-batch fitting on recorded transitions: ``gvm_steps`` Adam steps of the GVM on e_m,
+        then ``glc_steps`` of the GLC on e_c through that GVM, with G_c built from the RECORDED
+        states. A building block (tests, warm starts); the paper's whole pre-training -- the GVM on
+        predetermined manoeuvres, then the GLC in the GVM's closed loop -- is
+        ``envs.pretraining.pretrain_learner``. Returns the final losses.
         """
         out: dict[str, float] = {}
         for loss_fn, opt, key, steps in ((self.gvm_loss, self.opt_gvm, "loss_gvm", gvm_steps),

@@ -44,7 +44,7 @@ run E independent copies of the weights in one call (the recipe is in their docs
 
 **Fused computation.** ``G2O.forward`` runs every layer as a few large ops (``FusedG2OLayout``:
 the parameters gathered into per-layer blocks, one batched matmul over the node types, one
-incidence matmul for all attention logits, one masked softmax for all (edge type, destination)
+gather for all attention logits, one masked softmax for all (edge type, destination)
 groups, one matmul for all messages) instead of one edge type at a time
 (``G2O.forward_reference`` / ``HeteroGATLayer.forward``, kept as the readable reference; equal to
 float rounding, tests/test_batched_glc.py). ``fused_layer_bwd`` is its backward by hand, used by
@@ -56,7 +56,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -74,6 +74,7 @@ __all__ = [
     "ensemble_forward",
     "FusedG2OLayout",
     "FusedLayer",
+    "FusedConsts",
     "fused_layer",
     "fused_layer_fwd",
     "fused_layer_bwd",
@@ -283,10 +284,10 @@ class G2O(nn.Module):
             self._fz_refs = [(self.get_submodule(n.rpartition(".")[0]), n.rpartition(".")[2]) for n in fz.param_names]
             self.register_buffer("_fz_pad", fz.pad_index.clone(), persistent=False)
             for li, c in enumerate(fz.layers):
-                for k in ("inc", "neg", "sg"):
-                    self.register_buffer(f"_fz_{k}{li}", getattr(c, k).to(torch.get_default_dtype()), persistent=False)
-                for k in ("msg_idx", "edge_k"):
-                    self.register_buffer(f"_fz_{k}{li}", getattr(c, k).clone(), persistent=False)
+                for k in FusedConsts._fields:
+                    v = getattr(c, k)
+                    v = v.to(torch.get_default_dtype()) if k in FusedConsts.FLOAT else v.clone()
+                    self.register_buffer(f"_fz_{k}{li}", v, persistent=False)
 
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor] | None = None
                 ) -> dict[str, Tensor]:
@@ -302,7 +303,7 @@ class G2O(nn.Module):
         ts = [getattr(m, n) for m, n in self._fz_refs]
         flat = torch.cat([t.reshape(-1) for t in ts] + [ts[0].new_zeros(1)])
         blocks = fz.split(flat.index_select(0, self._fz_pad).unsqueeze(0))
-        consts = [tuple(getattr(self, f"_fz_{k}{li}") for k in ("inc", "neg", "sg", "msg_idx", "edge_k"))
+        consts = [FusedConsts(*(getattr(self, f"_fz_{k}{li}") for k in FusedConsts._fields))
                   for li in range(len(fz.layers))]
         Z = fz.run(blocks, X, Eall, consts)  # [1, R, T, n, M]
         return {t: Z[0, :, ti, :n].reshape(*batch, n, self.out_dim) for ti, (t, n, _) in enumerate(fz.node_info)}
@@ -342,6 +343,31 @@ class FusedLayer:
     sg: Tensor  # [T*n, G]: 1 at the destination node of group g
     msg_idx: Tensor  # [n_e] (source node, source slot) in the [T*n*S] table
     edge_k: Tensor  # [n_e] index of the edge's type among the featured ones (0 if featureless)
+    dst_idx: Tensor  # [n_e] (destination node, destination slot) in the [T*n*S] table
+    dst_mask: Tensor  # [T*n, n_e]: 1 at the edge's destination node (``sg`` per edge instead of per group)
+    group_node: Tensor  # [G] the destination node of group g (``sg``'s non-zero per column)
+
+
+class FusedConsts(NamedTuple):
+    """A layer's constant tensors in the dtype of the computation (``FusedG2OLayout.consts``).
+
+    ``inc`` and ``sg`` are 0/1 matrices; the forward uses the index form of ``inc @ a`` (two
+    non-zeros per row: ``a[msg_idx] + a[dst_idx]``) and of ``sg @ alpha`` (one non-zero per sum,
+    since every edge belongs to one group and every group to one node), which give exactly the
+    same numbers as the matmuls with a fraction of the work; the backward keeps ``inc.t() @ .``
+    (a sum over several edges per slot) as a matmul."""
+
+    inc: Tensor
+    neg: Tensor
+    sg: Tensor
+    msg_idx: Tensor
+    edge_k: Tensor
+    dst_idx: Tensor
+    dst_mask: Tensor
+    group_node: Tensor
+
+    #: the floating-point fields (the rest are indices)
+    FLOAT = ("inc", "neg", "sg", "dst_mask")
 
 
 class FusedG2OLayout:
@@ -360,6 +386,9 @@ class FusedG2OLayout:
         logit  = inc @ a + e . (W_e^T a_e)                 (a_src + a_dst + a_edge of every edge)
         alpha  = softmax over each (edge type, destination) group (one masked softmax)
         out    = sg @ alpha, then alpha @ (P_slots of the sources)   (one matmul for all messages)
+
+    where ``inc @ a`` and ``sg @ alpha`` (0/1 matrices) run as gathers (``FusedConsts``: the same
+    numbers, two resp. one non-zero term per sum)
         Z      = ReLU(out + P_skip + skip bias + sum of the edge types' biases)
 
     equal to the per-edge-type computation up to float rounding (the edge term is
@@ -444,20 +473,25 @@ class FusedG2OLayout:
             for e, g in enumerate(edge_group):
                 neg[g, 0, e] = 0.0
             sg = torch.zeros(T * n, G, dtype=torch.float64)
+            group_node = torch.zeros(G, dtype=torch.long)
             for (_, node), g in groups.items():
                 sg[node, g] = 1.0
+                group_node[g] = node
+            dst_mask = sg[:, edge_group].clone()  # [T*n, n_e]
             self.layers.append(FusedLayer(
                 T=T, n=n, F=Fm, W=W, H=H, C=C, S=S, n_e=n_e, G=G, D=D, slope=float(layer.negative_slope),
-                inc=inc, neg=neg, sg=sg, msg_idx=torch.tensor([a for a, _ in pairs]), edge_k=torch.tensor(edge_k)))
+                inc=inc, neg=neg, sg=sg, msg_idx=torch.tensor([a for a, _ in pairs]), edge_k=torch.tensor(edge_k),
+                dst_idx=torch.tensor([b for _, b in pairs]), dst_mask=dst_mask, group_node=group_node))
         self.block_names = [b[0] for b in blocks]
         self.block_shapes = [tuple(b[1]) for b in blocks]
         self.block_sizes = [int(np.prod(b[1])) for b in blocks]
         self.block_index = np.concatenate([b[2].reshape(-1) for b in blocks]).astype(np.int64)  # zero slot: P
         self.pad_index = torch.from_numpy(self.block_index.copy())
 
-    def consts(self, dtype: torch.dtype = torch.float32) -> list[tuple[Tensor, ...]]:
-        """Per layer (inc, neg, sg, msg_idx, edge_k) in ``dtype``."""
-        return [(c.inc.to(dtype), c.neg.to(dtype), c.sg.to(dtype), c.msg_idx, c.edge_k) for c in self.layers]
+    def consts(self, dtype: torch.dtype = torch.float32) -> list[FusedConsts]:
+        """Per layer its ``FusedConsts`` (floating-point ones in ``dtype``)."""
+        return [FusedConsts(*(getattr(c, k).to(dtype) if k in FusedConsts.FLOAT else getattr(c, k)
+                              for k in FusedConsts._fields)) for c in self.layers]
 
     def split(self, eng: Tensor) -> dict[str, Tensor]:
         """Gathered parameters ``[E, sum(block sizes)]`` -> blocks ``{name: [E, *shape]}`` (views)."""
@@ -537,7 +571,7 @@ def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: 
                     we: Tensor | None, ae: Tensor | None, X: Tensor, Eall: Tensor | None
                     ) -> tuple[Tensor, tuple]:
     """``fused_layer`` and what ``fused_layer_bwd`` needs (the same ops, so the same numbers)."""
-    inc, neg, sg, msg_idx, edge_k = consts
+    neg, msg_idx, edge_k = consts.neg, consts.msg_idx, consts.edge_k
     E, R = X.shape[0], X.shape[1]
     T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
     HC, SH = H * C, S * H * C
@@ -549,7 +583,7 @@ def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: 
     PS7 = PS.view(E, R, T, n, S, H, C)
     att7 = att.view(E, 1, T, 1, S, H, C)
     a = (PS7 * att7).sum(-1).view(E, R, T * n * S, H)
-    logit = torch.matmul(inc, a)  # [E, R, n_e, H]
+    logit = a.index_select(2, msg_idx) + a.index_select(2, consts.dst_idx)  # inc @ a: [E, R, n_e, H]
     if we is not None:
         w = (we * ae.unsqueeze(-1)).sum(-2).index_select(1, edge_k)  # [E, n_e, H, D]
         if L.D == 1:
@@ -559,7 +593,9 @@ def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: 
     l2 = F.leaky_relu(logit, L.slope)
     # softmax over the edges (last dim, the fast one) of each (edge type, destination) group
     alpha = torch.softmax(l2.transpose(-1, -2).unsqueeze(-3) + neg, dim=-1)  # [E, R, G, H, n_e]
-    anp = torch.matmul(sg, alpha.reshape(E, R, L.G, H * L.n_e)).view(E, R, T * n, H, L.n_e).transpose(2, 3)
+    # sg @ alpha: an edge's alpha is 0 outside its group, so the sum over groups is its group's
+    # value, placed at its destination node: [E, R, H, T*n, n_e]
+    anp = alpha.sum(2).unsqueeze(-2) * consts.dst_mask
     msgp = PS.index_select(2, msg_idx).view(E, R, L.n_e, H, C).permute(0, 1, 3, 2, 4)
     out = torch.matmul(anp, msgp)  # [E, R, H, T*n, C]
     out = out.permute(0, 1, 3, 2, 4).reshape(E, R, T, n, W)
@@ -572,7 +608,7 @@ def fused_layer_bwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, we: T
                     ) -> tuple[Tensor | None, dict[str, Tensor]]:
     """Backward of ``fused_layer_fwd`` by hand (no autograd graph): ``(dX, {W, att, bias, we, ae})``
     for ``dZ``; ``need_params=False`` gives only dX."""
-    inc, neg, sg, msg_idx, edge_k = consts
+    inc, msg_idx, edge_k = consts.inc, consts.msg_idx, consts.edge_k
     X, PS7, att7, l1, alpha, anp, msgp, Z = saved
     E, R = X.shape[0], X.shape[1]
     T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
@@ -581,7 +617,7 @@ def fused_layer_bwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, we: T
     dout = dpre.reshape(E, R, N, H, C).permute(0, 1, 3, 2, 4)  # [E, R, H, N, C]
     d_an = torch.matmul(dout, msgp.transpose(-1, -2))  # [E, R, H, N, n_e]
     d_msg = torch.matmul(anp.transpose(-1, -2), dout)  # [E, R, H, n_e, C]
-    d_alpha = torch.matmul(sg.t(), d_an.transpose(2, 3).reshape(E, R, N, H * n_e)).view(E, R, L.G, H, n_e)
+    d_alpha = d_an.index_select(3, consts.group_node).transpose(2, 3)  # sg.t() @ d_an: [E, R, G, H, n_e]
     d_l2 = torch.ops.aten._softmax_backward_data(d_alpha, alpha, -1, alpha.dtype).sum(2)  # over the groups
     d_l1 = torch.ops.aten.leaky_relu_backward(d_l2.transpose(-1, -2), l1, L.slope, False)
     da = torch.matmul(inc.t(), d_l1).view(E, R, T, n, S, H, 1)

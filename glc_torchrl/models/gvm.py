@@ -65,7 +65,7 @@ class GraphVehicleModel(nn.Module):
         mlp_hidden, mlp_layers: MLP_m hidden width and number of hidden layers.
         bias: the additive bias channel (see module doc).
         frame: ``"global"`` (the paper: Gamma scales x_dot, y_dot as printed) or ``"body"`` (ours:
-            Gamma and b act on the longitudinal / lateral velocity; see ``_apply``).
+            Gamma and b act on the longitudinal / lateral velocity; see ``apply_correction``).
     """
 
     def __init__(self, hidden_dim: int = 32, heads: int = 2, num_layers: int = 2, out_dim: int = 16,
@@ -115,11 +115,11 @@ class GraphVehicleModel(nn.Module):
         bb = None if b is None else b.to(state.dtype)
         X = state
         for _ in range(int(steps)):
-            chi_dot = self._apply(g, bb, kinematic_bicycle_derivative(X, steer, thr, params, brk), X[..., 2])
+            chi_dot = self.apply_correction(g, bb, kinematic_bicycle_derivative(X, steer, thr, params, brk), X[..., 2])
             X = X + chi_dot * t_s
         return X, gamma
 
-    def _apply(self, g: Tensor, b: Tensor | None, f: Tensor, theta: Tensor) -> Tensor:
+    def apply_correction(self, g: Tensor, b: Tensor | None, f: Tensor, theta: Tensor) -> Tensor:
         """chi_dot from Gamma, b and the prior's f. ``frame="global"`` (the paper): element-wise on
         (x_dot, y_dot, theta_dot, v_dot). ``"body"`` (ours): the first two entries of Gamma and b act
         on the velocity's components along and across the car's heading, then rotate back to x, y,
