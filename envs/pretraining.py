@@ -18,7 +18,6 @@ circuits only (never an evaluation track), at the vehicle's nominal parameters.
 """
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -127,11 +126,7 @@ def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: Tenso
         m = learner.gvm_loss(stream)
     out = {"transitions": int(stream.shape[0]), "loss_gvm": loss_gvm,
            "gvm_position_rmse_m": float(m["position_rmse_m"]), "prior_position_rmse_m": float(m["prior_position_rmse_m"])}
-    for _ in range(int(cfg.pretrain_glc_steps)):  # stage 2: warm start on the recorded dither states
-        loss = learner.glc_loss(dither)["loss_glc"]
-        learner.opt_glc.zero_grad(set_to_none=True)
-        loss.backward()
-        learner.opt_glc.step()
+    learner.pretrain(dither, glc_steps=int(cfg.pretrain_glc_steps))  # stage 2: warm start on the recorded states
     cl = pretrain_glc_closed_loop(learner, params, dt_s, int(cfg.pretrain_closed_loop_steps),
                                   track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc), seed=seed)
     out.update({f"closed_loop_{k}": v for k, v in cl.items()})

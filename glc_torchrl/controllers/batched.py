@@ -1176,14 +1176,7 @@ class _Engine:
                 sl = torch.where(okm.unsqueeze(-1), sl, torch.zeros((), dtype=_F32))
             loss_m = sl.sum((1, 2)) / (4 * n_m.clamp_min(1)).to(_F32)  # [E]
         with torch.no_grad():
-            okf = okm.to(_F64)
-            nm = n_m.to(_F64)
-            ed = e.detach()
-            rmse = torch.sqrt(((ed[..., :2] ** 2).sum(-1) * okf).sum(1) / nm).to(_F32)  # NaN when n = 0
-            prior = Xs + f.detach() * self.t_s
-            ep = Xn[..., :2] - prior[..., :2]
-            prior_rmse = torch.sqrt(((ep ** 2).sum(-1) * okf).sum(1) / nm).to(_F32)
-            gate = (n_m > 0) & (rmse.to(_F64) > gvm_epsilon)
+            rmse, prior_rmse, gate = self._gvm_stats(e.detach(), okm, n_m, Xs, Xn, f.detach(), self.t_s, gvm_epsilon)
         stepped_m = [bool(x) for x in gate.tolist()] if train_gvm else [False] * E
         if any(stepped_m):
             g = torch.autograd.grad(loss_m.sum(), leaf_m, allow_unused=True)
@@ -1268,14 +1261,8 @@ class _Engine:
             pos_err = (ec.detach().norm(dim=-1) * okcf).sum(1) / ncf
             steer_mean = (delta.detach() * okcf).sum(1) / ncf
         t2 = time.perf_counter()
-        return {
-            "loss_gvm": loss_m.detach(), "loss_glc": loss_c.detach(),
-            "gvm_position_rmse_m": rmse, "prior_position_rmse_m": prior_rmse,
-            "glc_position_error_m": pos_err, "glc_steer_mean_rad": steer_mean,
-            "gvm_updated": torch.tensor(stepped_m), "glc_updated": torch.tensor(stepped_c),
-            "num_valid_gvm": n_m, "num_valid_glc": n_c,
-            "gvm_update_ms": 1e3 * (t1 - t0), "glc_update_ms": 1e3 * (t2 - t1),
-        }
+        return self._result(loss_m.detach(), loss_c.detach(), rmse, prior_rmse, pos_err, steer_mean, stepped_m,
+                            stepped_c, n_m, n_c, t0, t1, t2)
 
 
 # ----------------------------------------------------------------------------------------------
