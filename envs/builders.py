@@ -135,8 +135,9 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     Returns ``(learner, settings, info)``: ``settings`` is the resolved variant, ``info`` says
     where the weights came from (``{"checkpoint": path or None, "source": "loaded" | "pretrained"}``).
     Pre-training (``envs.pretraining.pretrain_learner``): the GVM on predetermined excitation and
-    a dithered Stanley lap, then the GLC in the GVM's closed loop, on procedural circuits (never an
-    evaluation track) at the nominal parameters; its figures are ``info["pretrain"]``. The checkpoint
+    a dithered Stanley lap, then fine-tuned on dithered laps, then the GLC in the GVM's closed
+    loop, on procedural circuits (never an evaluation track) at the nominal parameters; its
+    figures are ``info["pretrain"]``. The checkpoint
     (``glc_checkpoint_path``) is written when missing and loaded when present; either way the
     online optimisers start fresh, so a run from a loaded checkpoint equals one that pre-trained.
     A checkpoint of another architecture is a ValueError naming the differing fields.

@@ -6,6 +6,12 @@ circuits only (never an evaluation track), at the vehicle's nominal parameters.
    keeps the car on the circuit) plus a gentler dithered Stanley lap; the GVM is fitted to those
    transitions by minibatch Adam on e_m. The paper learns "on the fly" while driving; fitting the
    recorded stream is the same loss on the same data, with several passes.
+   **Then a fine-tune on closed-loop laps (ours):** a few Adam steps at a lower rate on dithered
+   Stanley laps of two procedural circuits only. Why: SmoothL1 on metres weighs the excitation's
+   large errors most, so the fit is best where the prior is worst and biased where driving is
+   gentle; frozen, such a GVM lost to the bare prior on every recorded F1 Stanley lap (Kyalami,
+   Barcelona, Melbourne, none and D2) on both plants, and after the fine-tune it beat it on all of
+   them while keeping most of its gain on the excitation (see ARCHITECTURE.md).
 2. **GLC warm start (ours).** A few full-batch steps of e_c through that GVM on the RECORDED states
    of the dithered lap: cheap, and it keeps the first closed-loop steps on the circuit.
 3. **GLC in the GVM's closed loop (the paper).** A ``TrackEnv`` whose plant is the GVM itself
@@ -34,7 +40,8 @@ from glc_torchrl.controllers.online import DitheredStanley
 from glc_torchrl.reference import build_reference
 from glc_torchrl.tracks import generate_procedural_track
 
-__all__ = ["record_excitation", "record_dither", "fit_gvm", "pretrain_glc_closed_loop", "pretrain_learner"]
+__all__ = ["record_excitation", "record_dither", "fit_gvm", "finetune_gvm", "pretrain_glc_closed_loop",
+           "pretrain_learner"]
 
 
 def _env(track_seed: int, plant: Plant, params: TensorDictBase, dt_s: float, seed: int, max_steps: int) -> TrackEnv:
@@ -72,6 +79,34 @@ def fit_gvm(learner: OnlineGLCLearner, stream: TensorDictBase, steps: int, batch
         learner.opt_gvm.step()
     with torch.no_grad():
         return float(learner.gvm_loss(stream)["loss_gvm"]) if n else None
+
+
+def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
+                 dither: TensorDictBase) -> dict[str, float]:
+    """Stage 1b (module doc): ``pretrain_finetune_gvm_steps`` minibatch Adam steps, a fresh Adam at
+    ``pretrain_finetune_lr_gvm``, on ``dither`` plus ``pretrain_finetune_dither_steps`` transitions
+    of a dithered Stanley on procedural circuit ``pretrain_track_seed + 1``. Returns the GVM's and
+    the prior's one-step RMSE on those laps after it (``finetune_*``)."""
+    steps = int(cfg.pretrain_finetune_gvm_steps)
+    if steps <= 0:
+        return {"finetune_transitions": 0}
+    seed, track_seed = int(cfg.seed), int(cfg.pretrain_track_seed)
+    laps = [dither]
+    if int(cfg.pretrain_finetune_dither_steps) > 0:
+        laps.append(record_dither(plant, params, dt_s, int(cfg.pretrain_finetune_dither_steps),
+                                  track_seed=track_seed + 1, seed=seed + 1))
+    laps_td = torch.cat(laps) if len(laps) > 1 else laps[0]
+    opt = learner.opt_gvm
+    learner.opt_gvm = torch.optim.Adam(learner.gvm.parameters(), lr=float(cfg.pretrain_finetune_lr_gvm))
+    try:
+        loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seed)
+    finally:
+        learner.opt_gvm = opt
+    with torch.no_grad():
+        m = learner.gvm_loss(laps_td)
+    return {"finetune_transitions": int(laps_td.shape[0]), "finetune_loss_gvm": loss,
+            "finetune_gvm_position_rmse_m": float(m["position_rmse_m"]),
+            "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"])}
 
 
 def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
@@ -126,6 +161,7 @@ def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: Tenso
         m = learner.gvm_loss(stream)
     out = {"transitions": int(stream.shape[0]), "loss_gvm": loss_gvm,
            "gvm_position_rmse_m": float(m["position_rmse_m"]), "prior_position_rmse_m": float(m["prior_position_rmse_m"])}
+    out.update(finetune_gvm(learner, cfg, plant, params, dt_s, dither))
     learner.pretrain(dither, glc_steps=int(cfg.pretrain_glc_steps))  # stage 2: warm start on the recorded states
     cl = pretrain_glc_closed_loop(learner, params, dt_s, int(cfg.pretrain_closed_loop_steps),
                                   track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc), seed=seed)

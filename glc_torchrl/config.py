@@ -154,11 +154,12 @@ class GLCConfig(ControllerConfig):
     out_dim: int = 16  # M, node embedding width
     gvm_bias: Optional[bool] = None  # additive bias channel in the GVM (a steering offset becomes representable)
     gvm_frame: Optional[str] = None  # global (paper: Gamma on x_dot, y_dot) | body (on the car's lon/lat velocity)
-    lr_gvm: float = 3e-4  # online; 1e-3 jitters Gamma and the GVM falls behind the bare prior
+    lr_gvm: float = 1e-5  # online; each Adam step on one transition moves the weights by ~lr: 3e-4 and 1e-4
+    # left the fine-tuned GVM behind the prior on half the cells tried (ARCHITECTURE.md)
     lr_glc: float = 1e-5  # online; 1e-4 made the GLC unstable within a lap (max steer rate 9.6 rad/s)
     gvm_epsilon_m: float = 0.0  # the paper's gate: update the GVM only when its one-step error exceeds it
     online: bool = True  # online learning while driving (the paper: always on)
-    # compile the online step (inductor, C++; about 1 ms instead of 5 on one core; ~50 s the first
+    # compile the online step (inductor, C++; about 0.9 ms instead of 4.5 on one core; ~100 s the first
     # time, then cached): equal to the eager step to float rounding; falls back with a warning
     compile: bool = False
     seed: int = 0  # network initialisation
@@ -173,6 +174,10 @@ class GLCConfig(ControllerConfig):
     pretrain_gvm_steps: int = 2000  # minibatch Adam steps of the GVM on those transitions
     pretrain_gvm_batch: int = 256
     pretrain_lr_gvm: float = 1e-3
+    # then a fine-tune on dithered Stanley laps (ours; envs/pretraining.py: finetune_gvm)
+    pretrain_finetune_dither_steps: int = 3000  # transitions on procedural circuit pretrain_track_seed + 1
+    pretrain_finetune_gvm_steps: int = 1000  # minibatch Adam steps on those and the dither lap above
+    pretrain_finetune_lr_gvm: float = 3e-4
     pretrain_glc_steps: int = 200  # full-batch warm-start steps of the GLC on the recorded dither states (ours)
     pretrain_lr_glc: float = 1e-3
     pretrain_closed_loop_steps: int = 1500  # the paper's: the GLC drives the GVM and learns online

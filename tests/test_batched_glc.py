@@ -352,7 +352,8 @@ def _run_cfg(csv, batch, overrides=()):
             "controller=glc", "track=file", f"track.path={csv}", "run=quick", f"run.batch_size={batch}",
             "run.max_steps=120", "logger=results_only", "controller.pretrain_steps=400",
             "controller.pretrain_gvm_steps=30", "controller.pretrain_glc_steps=100",
-            "controller.pretrain_dither_steps=400", "controller.pretrain_closed_loop_steps=20", *overrides])
+            "controller.pretrain_dither_steps=400", "controller.pretrain_finetune_dither_steps=30",
+            "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=20", *overrides])
 
 
 def test_run_with_three_envs_equals_three_single_runs(tmp_path):
@@ -486,6 +487,38 @@ def test_compiled_step_equals_eager_to_float_rounding(stadium_track, pretrained)
     torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
     assert comp.glc_adam.steps == eager.glc_adam.steps and comp.gvm_adam.steps == eager.gvm_adam.steps
     torch.testing.assert_close(comp.glc_params, eager.glc_params, atol=6 * lr, rtol=0)
+
+
+@pytest.mark.slow
+def test_compiled_step_reuses_the_policy_forward_of_its_observation_only(stadium_track, pretrained):
+    """The compiled GLC step takes the recording policy call's Y_d and GLC forward where the eager
+    step reuses its _PolicyCache (the same observation, unchanged weights, every row valid) and
+    computes them where not (step 1: the policy saw another observation; the gated graph changed
+    nothing): the eager engine's numbers either way, to float rounding."""
+    from glc_torchrl.controllers.batched import compile_online_step
+
+    base = pretrained[0]["improved"]
+    ro = _transition_rows(stadium_track, steps=5)[:1]
+    runs = []
+    for comp in (False, True):
+        lrn = copy.deepcopy(base)
+        if comp:
+            compile_online_step(lrn)
+        v = lrn.glc_loss
+        pol = make_glc_policy(lrn.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps)
+        losses = []
+        for k in range(4):
+            pol(ro[:, k + (k == 1)].select(*GLC_IN_KEYS).clone())
+            info = lrn.update(ro[:, k:k + 1])
+            losses.append(torch.tensor([info["loss_gvm"], info["loss_glc"]]))
+        runs.append((torch.stack(losses), lrn))
+    (l0, eager), (l1, comp) = runs
+    # step 0: the policy ran the module (no fast update yet), step 1: another observation
+    assert comp._fast_state.compiled.reuses == 2
+    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    assert _adam(comp.opt_glc, comp.glc)[2] == _adam(eager.opt_glc, eager.glc)[2]
+    lr = base.opt_glc.param_groups[0]["lr"]
+    torch.testing.assert_close(_flat(comp.glc), _flat(eager.glc), atol=8 * lr, rtol=0)
 
 
 def test_compile_failure_falls_back_to_the_eager_engine(stadium_track, pretrained, monkeypatch):

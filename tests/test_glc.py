@@ -160,7 +160,8 @@ def _glc_cfg(overrides):
         return compose(config_name="config", overrides=[
             "controller=glc", "track=kyalami", "run.max_steps=40", "run.progress=false", "logger=results_only",
             "controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
-            "controller.pretrain_dither_steps=60", "controller.pretrain_closed_loop_steps=10", *overrides])
+            "controller.pretrain_dither_steps=60", "controller.pretrain_finetune_dither_steps=30",
+            "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10", *overrides])
 
 
 def test_controller_glc_runs_in_the_collector_and_learns_online(tmp_path, tracks_dir):
@@ -305,7 +306,8 @@ def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     env = {**__import__("os").environ, "GLC_CACHE_DIR": str(tmp_path / "cache")}
     fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
-            "controller.pretrain_dither_steps=60", "controller.pretrain_closed_loop_steps=10", f"hydra.run.dir={tmp_path / 'pre'}"]
+            "controller.pretrain_dither_steps=60", "controller.pretrain_finetune_dither_steps=30",
+            "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10", f"hydra.run.dir={tmp_path / 'pre'}"]
     out = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast],
                          capture_output=True, text=True, env=env, cwd=root, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]

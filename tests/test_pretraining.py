@@ -123,3 +123,37 @@ def test_fit_gvm_lowers_its_loss_and_closed_loop_pretraining_moves_only_the_glc(
     fit_gvm(again, stream, steps=20, batch_size=32)
     pretrain_glc_closed_loop(again, _params(), DT, 25, track_seed=2, lr_glc=1e-3)
     assert torch.equal(glc1, torch.cat([p.detach().reshape(-1) for p in again.glc.parameters()]))
+
+
+def test_finetune_gvm_fits_the_laps_with_its_own_optimiser_and_records_them(stadium_track, monkeypatch):
+    """Stage 1b: a fresh Adam at pretrain_finetune_lr_gvm on the dither lap plus a second dithered
+    drive (procedural circuit + 1); the learner's optimiser is left as it was; 0 steps: nothing."""
+    from types import SimpleNamespace
+
+    import envs.pretraining as pre
+
+    circuits = []
+    monkeypatch.setattr(pre, "generate_procedural_track", lambda seed: circuits.append(seed) or stadium_track)
+    plant = make_plant("kinematic")
+    dither = record_dither(plant, _params(), DT, 40, track_seed=1)
+    cfg = SimpleNamespace(seed=0, pretrain_track_seed=1, pretrain_finetune_dither_steps=30,
+                          pretrain_finetune_gvm_steps=15, pretrain_finetune_lr_gvm=1e-3, pretrain_gvm_batch=16)
+    learner = _learner()
+    opt = learner.opt_gvm
+    gvm0 = copy.deepcopy(learner.gvm.state_dict())
+    out = pre.finetune_gvm(learner, cfg, plant, _params(), DT, dither)
+    assert circuits[-1] == 2 and out["finetune_transitions"] == 70
+    assert learner.opt_gvm is opt and not opt.state  # its own optimiser; the learner's untouched
+    assert not all(torch.equal(gvm0[k], v) for k, v in learner.gvm.state_dict().items())
+    assert np.isfinite(out["finetune_gvm_position_rmse_m"]) and np.isfinite(out["finetune_prior_position_rmse_m"])
+    assert out["finetune_loss_gvm"] < float(_learner().gvm_loss(torch.cat([dither, record_dither(
+        plant, _params(), DT, 30, track_seed=2, seed=1)]))["loss_gvm"])
+    # same seed, same weights; zero steps: no change and no recording
+    again = _learner()
+    pre.finetune_gvm(again, cfg, plant, _params(), DT, dither)
+    assert all(torch.equal(learner.gvm.state_dict()[k], v) for k, v in again.gvm.state_dict().items())
+    idle = _learner()
+    n = len(circuits)
+    assert pre.finetune_gvm(idle, SimpleNamespace(**{**vars(cfg), "pretrain_finetune_gvm_steps": 0}), plant,
+                            _params(), DT, dither) == {"finetune_transitions": 0}
+    assert len(circuits) == n and all(torch.equal(gvm0[k], v) for k, v in idle.gvm.state_dict().items())

@@ -177,6 +177,7 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
 
     fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3",
             "controller.pretrain_glc_steps=5", "controller.pretrain_dither_steps=60",
+            "controller.pretrain_finetune_dither_steps=30", "controller.pretrain_finetune_gvm_steps=3",
             "controller.pretrain_closed_loop_steps=10"] if controller == "glc" else []
     base = [f"controller={controller}", "track=kyalami", "run.max_steps=60", "run.progress=false", *fast]
     res = run(_cfg([*base, "run.row_perturbs=[none,D1,D2]"]), tmp_path / "batched")

@@ -18,11 +18,11 @@ num_layers: 2
 out_dim: 16
 gvm_bias: null
 gvm_frame: null       # global (paper) | body
-lr_gvm: 3.0e-4         # online; 1e-3 jitters Gamma and the GVM falls behind the bare prior
+lr_gvm: 1.0e-5         # online; 3e-4 / 1e-4 jitter the pre-trained GVM behind the bare prior (ARCHITECTURE.md)
 lr_glc: 1.0e-5         # online rate; 1e-4 went unstable within a Kyalami lap
 gvm_epsilon_m: 0.0
 online: true
-compile: false         # compiled online step (inductor): ~1 ms instead of ~5 ms; ~50 s compile once
+compile: false         # compiled online step (inductor): ~0.9 ms instead of ~4.5 ms; ~100 s compile once (cached)
 seed: 0
 checkpoint: auto       # auto: per-vehicle file in $GLC_CACHE_DIR/checkpoints, made on first use | none | a path
 # pre-training (envs/pretraining.py) on procedural circuits pretrain_track_seed and +1
@@ -32,6 +32,9 @@ pretrain_dither_steps: 600      # dithered Stanley: GVM data and the GLC warm st
 pretrain_gvm_steps: 2000        # minibatch Adam steps of the GVM
 pretrain_gvm_batch: 256
 pretrain_lr_gvm: 1.0e-3
+pretrain_finetune_dither_steps: 3000  # then a fine-tune on dithered Stanley laps (procedural circuit +1):
+pretrain_finetune_gvm_steps: 1000     #   the excitation fit alone loses to the bare prior on gentle laps
+pretrain_finetune_lr_gvm: 3.0e-4
 pretrain_glc_steps: 200         # GLC warm start on the recorded dither states (ours)
 pretrain_lr_glc: 1.0e-3
 pretrain_closed_loop_steps: 1500  # the paper's GLC pre-training: the GLC drives the GVM, learning online

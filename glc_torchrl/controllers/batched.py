@@ -66,10 +66,11 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torch.nn import functional as F
+from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from glc_torchrl.controllers.glc import GLC_IN_KEYS, GLC_OUT_KEYS, GraphLateralController, OnlineGLCLearner
 from glc_torchrl.controllers.timing import TimedModule
@@ -1283,14 +1284,34 @@ _POLICY_NAMES = tuple(k if isinstance(k, str) else k[-1] for k in GLC_IN_KEYS)
 def _read_batch(batch: TensorDictBase, desired_mode: str) -> tuple[tuple, list[Tensor]]:
     """The entries of a transition batch ``_Rows`` reads: (their key paths, the tensors, contiguous)
     -- the compiled step's input (a compiled graph takes tensors, not a TensorDict)."""
-    g = batch.get
-    params, nxt = g("params"), g("next")
     paths = _ROW_PATHS + (("ref_window",) if desired_mode == "lookahead" else ())
-    out = [(g(k) if isinstance(k, str) else (params if k[0] == "params" else nxt).get(k[1])) for k in paths]
+    out = _read_plain(batch, paths)
+    if out is None:
+        g = batch.get
+        params, nxt = g("params"), g("next")
+        out = [(g(k) if isinstance(k, str) else (params if k[0] == "params" else nxt).get(k[1])) for k in paths]
     mask = batch.get(("collector", "mask"), None)
     if mask is not None:
         paths, out = paths + (("collector", "mask"),), out + [mask]
     return paths, [t.contiguous() for t in out]
+
+
+def _read_plain(batch: TensorDictBase, paths: tuple) -> list[Tensor] | None:
+    """``paths`` of a plain TensorDict (nested plain TensorDicts, dense tensors) straight from its
+    dicts: ``get`` per key is most of ``_read_batch``'s time at batch 1. None for anything else
+    (lazy stacks, a missing key, ...): the caller then reads with ``get``."""
+    if type(batch) is not TensorDict:
+        return None
+    d = batch._tensordict
+    params, nxt = d.get("params"), d.get("next")
+    if type(params) is not TensorDict or type(nxt) is not TensorDict:
+        return None
+    pd, nd = params._tensordict, nxt._tensordict
+    try:
+        out = [d[k] if isinstance(k, str) else (pd if k[0] == "params" else nd)[k[1]] for k in paths]
+    except KeyError:
+        return None
+    return out if all(type(t) is Tensor for t in out) else None
 
 
 def _batch_dict(paths: tuple, tensors: Sequence[Tensor]) -> dict:
@@ -1310,7 +1331,7 @@ def _compiled_gvm_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[T
     """The GVM step of ``_Engine._step_by_hand`` without data-dependent control flow (always the
     masked forms; Adam applied where the gate is open): traced into one graph. ``ts``: the batch
     (``_read_batch``), [row_mask], the GVM's storage, Adam's moments, Adam's bias terms of this
-    step ``[2, E]`` float64 (``_adam_terms``), epsilon [E], [G_m's edges]. Mutates the storage and
+    step ``[2, E]`` float64 (``CompiledStep._adam_terms``), epsilon [E], [G_m's edges]. Mutates the storage and
     the moments."""
     paths, bs, E, has_row_mask, train, has_edges = cfg
     nb = len(paths)
@@ -1329,60 +1350,182 @@ def _compiled_gvm_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[T
     rmse, prior_rmse, gate = eng._gvm_stats(e, okm, n, rm.er(rm.X), rm.er(rm.X_next), f, eng.t_s, eps)
     gate = gate & train
     _adam_where_(gvm_p, eng.gvm_grad(saved), gvm_m, gvm_v, terms[0], terms[1], gate)
-    return loss, rmse, prior_rmse, gate, n
+    return loss, rmse, prior_rmse, gate, n, _summary(loss, rmse, prior_rmse, gate)
 
 
-def _compiled_glc_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[Tensor, ...]:
+def _compiled_glc_phase(eng: "_Engine", cfg: tuple, ts: list[Tensor], policy: tuple | None = None
+                        ) -> tuple[Tensor, ...]:
     """The GLC step of ``_Engine._step_by_hand`` (G_c and the GLC forward computed here) without
     data-dependent control flow, through the GVM in the given storage (already updated). ``ts``:
     the batch, [row_mask], the GVM's storage, the GLC's storage, Adam's moments, Adam's bias terms,
-    [G_m's edges], [G_c's edges]. Mutates the GLC's storage and moments."""
-    paths, bs, E, has_row_mask, train, has_edges = cfg
+    [G_m's edges], [G_c's edges]. Mutates the GLC's storage and moments.
+
+    ``policy``: the layout of a recording policy graph (``_compiled_policy``) for the variant that
+    reuses its call (its outputs follow in ``ts``) instead of computing Y_d, G_c and the GLC
+    forward again, as the eager step reuses ``_PolicyCache``. Valid only where the policy saw this
+    very observation and every row is valid (the eager reuse's conditions; the caller checked the
+    weights and settings): the graph checks both and reports it in its summary's last row, with
+    the Adam step gated off where it fails (the caller then runs the plain variant; the gated step
+    writes back the old values exactly)."""
+    paths, bs, E, has_row_mask, train, has_edges = cfg[:6]
     nb = len(paths)
     rest = ts[nb:]
     row_mask = rest.pop(0) if has_row_mask else None
     gvm_p, glc_p, glc_m, glc_v, terms = rest[:5]
     Em, Ec = (rest[5], rest[6]) if has_edges else (None, None)
-    rows = _Rows(_batch_dict(paths, ts[:nb]), E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask,
-                 batch_shape=bs)
-    ok = rows.valid("glc")
-    rc = rows.sanitized(ok)
+    bd = _batch_dict(paths, ts[:nb])
+    rows = _Rows(bd, E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask, batch_shape=bs)
+    use = None
+    if policy is None:
+        ok = rows.valid("glc")
+        rc = rows.sanitized(ok)
+        Xc = eng.inputs.glc_nodes(rc, check=False)
+        delta, glc_cache = eng.glc_fwd(eng._blocks(eng.cp, glc_p), Xc, Ec)
+        wheels = eng.inputs.wheel_nodes(rc)
+    else:  # the recorded policy call's: its observation, Y_d and GLC forward (``_compiled_policy``)
+        names, spec, where, zshape = policy
+        delta, packs = rest[7 if has_edges else 5], rest[8 if has_edges else 6:]
+        vals = _unpack(packs, where)
+        obs = dict(zip(names, vals))
+        saved, inputs, w2, rows.desired = tree_unflatten(vals[len(names):], spec)
+        ok = rows.valid("glc")
+        use = _same_observation(bd, obs, rows.N) & ok.all()
+        rc = rows  # every row valid where ``use`` holds: sanitizing would change nothing
+        glc_cache = (saved, inputs, zshape, w2, eng._blocks(eng.cp, glc_p), Ec)
+        wheels = saved[0][0][:, :, eng.inputs.t_cur]  # G_c's nodes (the first layer's input): G_m's wheels
     okc = ok.view(E, rows.R)
     n = okc.sum(1)
-    Xc = eng.inputs.glc_nodes(rc, check=False)
-    delta, glc_cache = eng.glc_fwd(eng._blocks(eng.cp, glc_p), Xc, Ec)
-    loss, ec32, saved = eng.glc_loss(eng._blocks(eng.gp, gvm_p), delta, eng.inputs.wheel_nodes(rc), Em, rc, okc, n)
+    loss, ec32, saved_c = eng.glc_loss(eng._blocks(eng.gp, gvm_p), delta, wheels, Em, rc, okc, n)
     on = (n > 0) & train
-    _adam_where_(glc_p, eng.glc_grad(saved, glc_cache), glc_m, glc_v, terms[0], terms[1], on)
+    if use is not None:
+        on = on & use
+    _adam_where_(glc_p, eng.glc_grad(saved_c, glc_cache), glc_m, glc_v, terms[0], terms[1], on)
     okcf = okc.to(_F32)
     ncf = n.to(_F32)
     pos_err = (ec32.norm(dim=-1) * okcf).sum(1) / ncf
     steer_mean = (delta * okcf).sum(1) / ncf
-    return loss, pos_err, steer_mean, on, n
+    if use is None:
+        return loss, pos_err, steer_mean, on, n, _summary(loss, pos_err, on)
+    return loss, pos_err, steer_mean, on, n, _summary(loss, pos_err, on, use.expand(E))
 
 
-def _compiled_policy(eng: "_Engine", cfg: tuple, ts: list[Tensor]) -> tuple[Tensor]:
-    """delta [E, R] float32 of the GLC in the given storage on the policy's inputs (``_policy_forward``)."""
-    E, desired, t_s, lookahead_steps, has_edges = cfg
+def _summary(*rows: Tensor) -> Tensor:
+    """``[len(rows), E]`` float64 of per-learner results (float32 / bool: exact in float64): the
+    host reads them with one ``tolist`` (a ``float()`` per result costs more than the rest)."""
+    return torch.stack([r.to(_F64) for r in rows])
+
+
+def _same_observation(bd: dict, obs: dict[str, Tensor], N: int) -> Tensor:
+    """0-d bool: the policy's inputs ``obs`` are the batch's (``_batch_dict``) value for value, as
+    ``_PolicyCache.matches`` compares them (NaN never equals; other shapes or dtypes: False)."""
+    same = torch.ones((), dtype=torch.bool)
+    for k, a in obs.items():
+        b = bd["params"][k] if k in _Obs.GEOMETRY else bd[k]
+        if a.dtype != b.dtype or a.numel() != b.numel() or a.numel() % N:
+            return torch.zeros((), dtype=torch.bool)
+        same = same & (a.reshape(N, -1) == b.reshape(N, -1)).all()
+    return same
+
+
+def _pack(ts: Sequence[Tensor]) -> tuple[list[Tensor], tuple]:
+    """``ts`` as one flat tensor per dtype, and where each one is in them (``_unpack``): a graph's
+    output per tensor costs an allocation, a free and wrapper work per call, a few copied KB less."""
+    dtypes = sorted({t.dtype for t in ts}, key=str)
+    parts: list[list[Tensor]] = [[] for _ in dtypes]
+    offsets = [0] * len(dtypes)
+    where = []
+    for t in ts:
+        i = dtypes.index(t.dtype)
+        where.append((i, offsets[i], tuple(t.shape)))
+        parts[i].append(t.reshape(-1))
+        offsets[i] += t.numel()
+    return [torch.cat(p) for p in parts], tuple(where)
+
+
+def _unpack(packs: Sequence[Tensor], where: tuple) -> list[Tensor]:
+    return [packs[i][o:o + math.prod(shape)].view(shape) for i, o, shape in where]
+
+
+def _compiled_policy(eng: "_Engine", cfg: tuple, ts: list[Tensor], layout: list | None = None) -> tuple[Tensor, ...]:
+    """delta [E, R] float32 of the GLC in the given storage on the policy's inputs (``_policy_forward``).
+
+    ``layout`` (a list, filled at trace time): also record what the GLC step reuses (the
+    ``_compiled_glc_phase`` variant with ``policy``): the observation it compares, Y_d and
+    ``glc_fwd``'s intermediates, packed (``_pack``); ``layout`` gets how to unpack them."""
+    E, desired, t_s, lookahead_steps, has_edges = cfg[:5]
     v = dict(zip(_POLICY_NAMES, ts))
     glc_p = ts[len(_POLICY_NAMES)]
     Ec = ts[len(_POLICY_NAMES) + 1] if has_edges else None
     obs = _Obs.from_values(v, E, desired, t_s, lookahead_steps)
-    return (eng.glc_delta(eng._blocks(eng.cp, glc_p), eng.inputs.glc_nodes(obs, check=False), Ec),)
-
-
-def _adam_terms(steps: Sequence[Sequence[int]], lrs: Sequence[float]) -> Tensor:
-    """``[n_nets, 2, E]`` float64: per network (its learners' step counts, its lr) Adam's
-    ``-lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` at t = step + 1 of each learner, in python
-    doubles as ``adam_step_`` (computed once here: inside a compiled loop the powers would be
-    evaluated per element)."""
-    return torch.tensor([[[-(lr / (1 - _BETA1 ** (s + 1))) for s in st], [(1 - _BETA2 ** (s + 1)) ** 0.5 for s in st]]
-                         for st, lr in zip(steps, lrs)], dtype=_F64)
+    blocks, X = eng._blocks(eng.cp, glc_p), eng.inputs.glc_nodes(obs, check=False)
+    if layout is None:
+        return (eng.glc_delta(blocks, X, Ec),)
+    delta, (saved, inputs, zshape, w2, _, _) = eng.glc_fwd(blocks, X, Ec)
+    names = [k for k in _POLICY_NAMES if k != "ref_window" or desired == "lookahead"]  # what Y_d read
+    leaves, spec = tree_flatten((saved, inputs, w2, obs.desired))
+    packs, where = _pack([v[k] for k in names] + leaves)
+    layout.append((tuple(names), spec, where, tuple(zshape)))
+    return (delta, *packs)
 
 
 #: inductor options of the compiled step (``CompiledStep``): the C++ wrapper calls the kernels
 #: without a python frame each
 COMPILE_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
+
+#: matrix products of at most this many multiply-adds are written as a broadcast product and a
+#: sum (``_small_matmul_pass``), which inductor fuses into its C++ loops: at batch 1 every one of
+#: the ~50 products of a step is that small, and an extern call of aten's GEMM for each costs more
+#: than its arithmetic. Larger ones (many learners) keep the GEMM.
+_SMALL_MM_MACS = 1 << 16
+_SMALL_MM_PASS = None
+
+
+def _small_matmul_pass():
+    """inductor's post-grad pass (``post_grad_custom_post_pass``) that writes the small ``bmm`` /
+    ``mm`` / ``addmm`` as a broadcast product and a sum, their inputs realized: what inductor's own
+    ``decompose_mm_pass`` does, whose CPU thresholds (batch 1 only) are fixed when it is imported.
+    The same maths, float rounding (the sum runs in another order than the GEMM's); the three
+    graphs ran 15-25% faster with it. Made at the first compile (it imports inductor)."""
+    global _SMALL_MM_PASS
+    if _SMALL_MM_PASS is not None:
+        return _SMALL_MM_PASS
+    from torch._inductor.custom_graph_pass import CustomGraphPass
+    from torch._inductor.pattern_matcher import Arg, CallFunction, PatternMatcherPass, register_graph_pattern
+
+    aten = torch.ops.aten
+    patterns = PatternMatcherPass(pass_name="glc_small_matmul")
+
+    def replace(match, repl, args, macs: int) -> None:
+        if macs <= _SMALL_MM_MACS:
+            match.replace_by_example(repl, args)
+            for n in args:  # read from memory in the loops, not recomputed there
+                n.meta["inductor_realize_to_strides"] = True
+
+    @register_graph_pattern(CallFunction(aten.bmm, Arg(), Arg()), pass_dict=patterns)
+    def _bmm(match, a, b):
+        (B, M, K), N = a.meta["val"].shape, b.meta["val"].shape[2]
+        replace(match, lambda x, y: torch.sum(x[:, :, :, None] * y[:, None, :, :], dim=-2), [a, b],
+                B * M * K * N)
+
+    @register_graph_pattern(CallFunction(aten.mm, Arg(), Arg()), pass_dict=patterns)
+    def _mm(match, a, b):
+        (M, K), N = a.meta["val"].shape, b.meta["val"].shape[1]
+        replace(match, lambda x, y: torch.sum(x[:, :, None] * y[None, :, :], dim=-2), [a, b], M * K * N)
+
+    @register_graph_pattern(CallFunction(aten.addmm, Arg(), Arg(), Arg()), pass_dict=patterns)
+    def _addmm(match, c, a, b):
+        (M, K), N = a.meta["val"].shape, b.meta["val"].shape[1]
+        replace(match, lambda z, x, y: torch.sum(x[:, :, None] * y[None, :, :], dim=-2) + z, [c, a, b], M * K * N)
+
+    class _Pass(CustomGraphPass):
+        def __call__(self, graph) -> None:
+            patterns.apply(graph)
+
+        def uuid(self) -> str:  # inductor's disk cache key
+            return f"glc_small_matmul-1-{_SMALL_MM_MACS}"
+
+    _SMALL_MM_PASS = _Pass()
+    return _SMALL_MM_PASS
 
 
 class CompiledStep:
@@ -1396,8 +1539,10 @@ class CompiledStep:
     functions, traced), with every data-dependent branch in its masked form (a row or a learner
     left out contributes exact zeros; a gated Adam step keeps the old entries): results equal the
     eager engine's to float rounding (inductor fuses and reorders float ops), not bit for bit, and
-    are deterministic on CPU for a given number of threads. The update computes G_c and the GLC
-    forward again instead of reusing the policy's (nothing passes between the graphs).
+    are deterministic on CPU for a given number of threads. A policy call that records (the single
+    learner's, and the batched one's under ``record_policy_graph``) also returns Y_d and the GLC
+    forward's intermediates, and the step's GLC graph takes them instead of computing them again
+    where the eager step would reuse its ``_PolicyCache`` (``_compiled_glc_phase``).
 
     How: each function is traced once per input signature with ``make_fx`` (on fake tensors,
     nothing runs) and compiled with inductor's ``compile_fx`` -- what ``torch.compile`` does after
@@ -1414,6 +1559,14 @@ class CompiledStep:
         self.failed: BaseException | None = None
         self.compile_s: dict[str, float] = {}
         self._graphs: dict[tuple, Any] = {}
+        #: the recording policy graphs' layouts (``_compiled_policy``), by (cfg, signature)
+        self._layouts: dict[tuple, tuple] = {}
+        #: the last policy call's ``_PolicyRecord`` (``policy(record=True)``), taken by ``step``
+        self._record: _PolicyRecord | None = None
+        #: the last step's results of ``_INFO_KEYS`` as python floats, one per learner
+        self.floats: dict[str, list[float]] = {}
+        #: steps whose GLC graph took the policy call's forward (``_compiled_glc_phase`` with ``policy``)
+        self.reuses = 0
         if not (engine.manual and engine.head.supported):  # the traced step is the by-hand one
             self._fail(UnsupportedNetwork("the compiled step needs the by-hand head (_HandHead.supported)"))
 
@@ -1445,7 +1598,7 @@ class CompiledStep:
             with torch.no_grad():
                 gm = make_fx(lambda *ts: fn(eng, cfg, list(ts)), tracing_mode="fake",
                              _allow_non_fake_inputs=True)(*tensors)
-                with inductor_config.patch(COMPILE_OPTIONS):
+                with inductor_config.patch({"post_grad_custom_post_pass": _small_matmul_pass(), **COMPILE_OPTIONS}):
                     g = compile_fx(gm, list(tensors))
         except Exception as exc:  # noqa: BLE001 -- any failure to compile: the eager engine from now on
             self._fail(exc)
@@ -1453,6 +1606,22 @@ class CompiledStep:
         self._graphs[key] = g
         self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
         return g
+
+    def _adam_terms(self, steps: Sequence[Sequence[int]], lrs: Sequence[float], E: int) -> tuple[Tensor, Tensor]:
+        """``[2, E]`` float64 per network (its learners' step counts, its lr): Adam's
+        ``-lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` at t = step + 1 of each learner, in python
+        doubles as ``adam_step_`` (computed here once: inside a compiled loop the powers would be
+        evaluated per element). Written into one buffer kept across steps through a numpy view:
+        building a tensor from python lists each step cost more than the rest of the bookkeeping."""
+        buf = self.__dict__.get("_terms")
+        if buf is None or buf[0].shape[-1] != E:
+            t = torch.zeros(2, 2, E, dtype=_F64)
+            buf = self._terms = (t, t.numpy(), t.unbind(0))
+        _, a, views = buf
+        for i, (st, lr) in enumerate(zip(steps, lrs)):
+            a[i, 0] = [-(lr / (1 - _BETA1 ** (s + 1))) for s in st]
+            a[i, 1] = [(1 - _BETA2 ** (s + 1)) ** 0.5 for s in st]
+        return views
 
     def _all_learners(self, E: int) -> Tensor:
         if getattr(self, "_ones", None) is None or self._ones.shape[0] != E:
@@ -1469,8 +1638,10 @@ class CompiledStep:
         return eps
 
     def policy(self, v: dict[str, Tensor], E: int, desired: str, t_s: float, lookahead_steps: float,
-               glc_p: Tensor) -> Tensor | None:
-        """delta [E, R] (``_policy_forward`` compiled), None if compiling failed."""
+               glc_p: Tensor, record: bool = False) -> Tensor | None:
+        """delta [E, R] (``_policy_forward`` compiled), None if compiling failed. ``record``: keep
+        what the next ``step`` on this observation reuses (``_PolicyRecord``)."""
+        self._record = None
         if self.failed is not None:
             return None
         eng = self.engine
@@ -1480,15 +1651,28 @@ class CompiledStep:
                 eng.inputs.glc_nodes(_Obs.from_values(v, E, desired, t_s, lookahead_steps))
             Ec = eng.inputs.edges_of("glc", {k: v[k].reshape(N) for k in _Obs.GEOMETRY}, E, N // E, t_s)
             ts = [v[k].contiguous() for k in _POLICY_NAMES] + [glc_p] + ([] if Ec is None else [Ec])
-            g = self._graph("policy", _compiled_policy,
-                            (E, desired, float(t_s), float(lookahead_steps), Ec is not None), ts)
-            return None if g is None else g(*ts)[0]
+            cfg = (E, desired, float(t_s), float(lookahead_steps), Ec is not None, bool(record))
+            sig = tuple([(t.shape, t.dtype) for t in ts])
+            if not record:
+                g = self._graph("policy", _compiled_policy, cfg, ts, sig)
+                return None if g is None else g(*ts)[0]
+            layout: list = []
+            g = self._graph("policy", lambda e, c, t: _compiled_policy(e, c, t, layout), cfg, ts, sig)
+            if g is None:
+                return None
+            if layout:  # traced just now
+                self._layouts[(cfg, sig)] = layout[0]
+            out = g(*ts)
+            self._record = _PolicyRecord(glc_p, (desired, float(t_s), float(lookahead_steps)), E, N, (cfg, sig),
+                                         self._layouts[(cfg, sig)], out)
+            return out[0]
 
     def step(self, batch: TensorDictBase, E: int, gvm_p: Tensor, glc_p: Tensor, gvm_adam: _AdamState,
              glc_adam: _AdamState, *, lr_gvm: float, lr_glc: float, gvm_epsilon: Tensor | float, train_gvm: bool,
              train_glc: bool, row_mask: Tensor | None = None) -> dict[str, Any] | None:
-        """``_Engine.step`` on ``batch`` compiled (the same result dict); None if compiling failed
-        (nothing changed: run the eager step)."""
+        """``_Engine.step`` on ``batch`` compiled (the same result dict, plus
+        ``reused_policy_forward``); None if compiling failed (nothing changed: run the eager step)."""
+        rec, self._record = self._record, None
         if self.failed is not None:
             return None
         eng = self.engine
@@ -1504,33 +1688,67 @@ class CompiledStep:
                 rows = _Rows(batch, E, eng.desired, eng.t_s, eng.lookahead_steps, row_mask)
                 eng.inputs.glc_nodes(rows)
                 eng.inputs.gvm_nodes(eng.inputs.wheel_nodes(rows), rows.steer, rows.throttle, rows)
-            if row_mask is None:  # one graph whether or not some learners sit out (no recompile mid-run)
-                row_mask = self._all_learners(E)
-            extra = [row_mask.reshape(E).to(torch.bool).contiguous()]
+            # the policy call's forward is reused where the eager step's would be (the graph checks the
+            # observation and the rows); a learner sitting out (row_mask) would fail that check
+            reuse = (rec is not None and row_mask is None and rec.storage is glc_p and rec.version == glc_p._version
+                     and rec.E == E and rec.N == N and rec.settings == (eng.desired, eng.t_s, eng.lookahead_steps))
+            # one graph whether or not some learners sit out (no recompile mid-run)
+            extra = [self._all_learners(E) if row_mask is None else row_mask.reshape(E).to(torch.bool).contiguous()]
             edges = Em is not None and Ec is not None
-            terms_m, terms_c = _adam_terms((gvm_adam.steps, glc_adam.steps), (lr_gvm, lr_glc)).unbind(0)
+            terms_m, terms_c = self._adam_terms((gvm_adam.steps, glc_adam.steps), (lr_gvm, lr_glc), E)
             eps = self._epsilon(gvm_epsilon, E)
             ts_m = [*bt, *extra, gvm_p, gvm_adam.m, gvm_adam.v, terms_m, eps, *([Em] if edges else [])]
             ts_c = [*bt, *extra, gvm_p, glc_p, glc_adam.m, glc_adam.v, terms_c, *([Em, Ec] if edges else [])]
             n_graphs = len(self._graphs)
             sig = (tuple([(t.shape, t.dtype) for t in bt]), gvm_p.shape, glc_p.shape)
-            g_m = self._graph("gvm_step", _compiled_gvm_phase,
-                              (paths, bs, E, row_mask is not None, bool(train_gvm), edges), ts_m, sig)
-            g_c = self._graph("glc_step", _compiled_glc_phase,
-                              (paths, bs, E, row_mask is not None, bool(train_glc), edges), ts_c, sig)
-            if g_m is None or g_c is None:
+            cfg_m = (paths, bs, E, True, bool(train_gvm), edges)
+            cfg_c = (paths, bs, E, True, bool(train_glc), edges)
+            g_m = self._graph("gvm_step", _compiled_gvm_phase, cfg_m, ts_m, sig)
+            g_c = self._graph("glc_step", _compiled_glc_phase, cfg_c, ts_c, sig)  # also the fallback of g_r
+            g_r = None
+            if reuse and g_c is not None:
+                ts_r = [*ts_c, *rec.outputs]
+                g_r = self._graph("glc_step", lambda e, c, t: _compiled_glc_phase(e, c, t, rec.layout),
+                                  cfg_c + (rec.key,), ts_r, sig)
+            if g_m is None or g_c is None or (reuse and g_r is None):
                 return None
             if len(self._graphs) != n_graphs:
                 t0 = time.perf_counter()  # the step's time, not the compile's
-            loss_m, rmse, prior_rmse, gate_m, n_m = g_m(*ts_m)
+            loss_m, rmse, prior_rmse, gate_m, n_m, sum_m = g_m(*ts_m)
+            sm = sum_m.tolist()
             t1 = time.perf_counter()
-            loss_c, pos_err, steer_mean, gate_c, n_c = g_c(*ts_c)
-            flags = torch.cat([gate_m, gate_c]).tolist()
-        gvm_adam.steps = [s + o for s, o in zip(gvm_adam.steps, flags[:E])]
-        glc_adam.steps = [s + o for s, o in zip(glc_adam.steps, flags[E:])]
+            reused = False
+            if g_r is not None:
+                loss_c, pos_err, steer_mean, gate_c, n_c, sum_c = g_r(*ts_r)
+                sc = sum_c.tolist()
+                reused = bool(sc[3][0])
+                self.reuses += reused
+            if not reused:  # nothing (valid) recorded: G_c and the GLC forward in the graph
+                loss_c, pos_err, steer_mean, gate_c, n_c, sum_c = g_c(*ts_c)
+                sc = sum_c.tolist()
+        gvm_adam.steps = [s + int(o) for s, o in zip(gvm_adam.steps, sm[3])]
+        glc_adam.steps = [s + int(o) for s, o in zip(glc_adam.steps, sc[2])]
         t2 = time.perf_counter()
-        return eng._result(loss_m, loss_c, rmse, prior_rmse, pos_err, steer_mean, gate_m, gate_c, n_m, n_c,
-                           t0, t1, t2)
+        self.floats = {"loss_gvm": sm[0], "loss_glc": sc[0], "gvm_position_rmse_m": sm[1],  # _INFO_KEYS' order
+                       "prior_position_rmse_m": sm[2], "glc_position_error_m": sc[1], "gvm_updated": sm[3],
+                       "glc_updated": sc[2]}
+        out = eng._result(loss_m, loss_c, rmse, prior_rmse, pos_err, steer_mean, gate_m, gate_c, n_m, n_c,
+                          t0, t1, t2)
+        out["reused_policy_forward"] = reused
+        return out
+
+
+class _PolicyRecord:
+    """A compiled policy call (``CompiledStep.policy`` with ``record``) for the next step to reuse:
+    the GLC's storage and its version at the call (any later write into the weights moves it),
+    the Y_d settings, E and N, the policy graph's key, layout and outputs."""
+
+    __slots__ = ("storage", "version", "settings", "E", "N", "key", "layout", "outputs")
+
+    def __init__(self, storage: Tensor, settings: tuple, E: int, N: int, key: tuple, layout: tuple,
+                 outputs: list[Tensor]):
+        self.storage, self.version, self.settings = storage, storage._version, settings
+        self.E, self.N, self.key, self.layout, self.outputs = E, N, key, layout, outputs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1550,6 +1768,12 @@ def _check_adam(opt: torch.optim.Optimizer, params: Sequence[Tensor]) -> dict:
     if len(g["params"]) != len(params) or not all(map(operator.is_, g["params"], params)):
         raise UnsupportedNetwork("optimiser does not hold exactly the network's parameters")
     return g
+
+
+def _adam_settings(g: dict) -> tuple:
+    """The settings of an Adam param group that ``_check_adam`` checks, but the lr and the params."""
+    return (tuple(g["betas"]), g["eps"], g["weight_decay"], g["amsgrad"], g["maximize"],
+            g.get("decoupled_weight_decay", False), g.get("differentiable", False), g.get("capturable", False))
 
 
 def _adam_state_of(opt: torch.optim.Adam, params: Sequence[Tensor]) -> tuple[Tensor, Tensor, int]:
@@ -1668,19 +1892,40 @@ class _AliasedNet:
 
     def aliased(self) -> bool:
         """The module's parameters are still the views of ``flat`` (nobody replaced ``.data``)."""
-        return [p.data_ptr() for p in self.params] == self.ptrs
+        return list(map(Tensor.data_ptr, self.params)) == self.ptrs  # map: a fifth faster than a listcomp
 
     def adam(self) -> _AdamState:
+        # the step counts read once per change (torch's Adam increments them in place, which bumps
+        # the version counter): a per-step tolist would be a tenth of the compiled step's overhead
+        hit = self.__dict__.get("_adam_hit")
+        if hit is not None and hit[0] == self.steps._version and hit[1] is self.steps:
+            return _AdamState(self.m, self.v, [hit[2]])
         s = self.steps.tolist()
         if min(s) != max(s):  # torch's optimiser stepped some parameters only
             raise UnsupportedNetwork("parameters of one network have different Adam step counts")
+        self._adam_hit = (self.steps._version, self.steps, int(s[0]))
         return _AdamState(self.m, self.v, [int(s[0])])
 
     def stepped(self) -> None:
+        hit = self.__dict__.get("_adam_hit")
         self.steps.add_(1.0)
+        if hit is not None and hit[1] is self.steps:
+            self._adam_hit = (self.steps._version, self.steps, hit[2] + 1)
 
     def lr(self) -> float:
-        return float(_check_adam(self.opt, self.params)["lr"])
+        # the full check (``_check_adam``) once per param group object and settings; then the lr
+        opt = self.opt
+        pgs = opt.param_groups
+        g = pgs[0] if len(pgs) == 1 else None
+        hit = self.__dict__.get("_lr_hit")
+        if (g is not None and hit is not None and hit[0] is g and hit[1] is g["params"] and len(g["params"]) == hit[2]
+                and hit[3] == _adam_settings(g)):
+            lr = g["lr"]
+            if not isinstance(lr, Tensor):
+                return float(lr)
+        g = _check_adam(opt, self.params)
+        self._lr_hit = (g, g["params"], len(g["params"]), _adam_settings(g))
+        return float(g["lr"])
 
 
 class _FastState:
@@ -1730,7 +1975,7 @@ def fast_policy_forward(glc: nn.Module, v: dict[str, Tensor], t_s: float, desire
         return None
     eng = st.engine
     if st.compiled is not None:
-        delta = st.compiled.policy(v, 1, desired, t_s, lookahead_steps, st.glc.flat)
+        delta = st.compiled.policy(v, 1, desired, t_s, lookahead_steps, st.glc.flat, record=True)
         if delta is not None:
             return delta.reshape(v["speed_m_s"].shape)
     with torch.no_grad():
@@ -1789,10 +2034,12 @@ def fast_online_update(learner: OnlineGLCLearner, batch: TensorDictBase) -> dict
     kw = dict(lr_gvm=lr_gvm, lr_glc=lr_glc, gvm_epsilon=float(learner.gvm_epsilon), train_gvm=learner.train_gvm,
               train_glc=learner.train_glc)
     out = None if st.compiled is None else st.compiled.step(batch, 1, st.gvm.flat, st.glc.flat, a_m, a_c, **kw)
-    if out is None:
+    if out is not None:
+        info = {k: x[0] for k, x in st.compiled.floats.items()}
+    else:
         rows = _Rows(batch, 1, loss.desired, learner.t_s, loss.lookahead_steps, cache=cache, glc_storage=st.glc.flat)
         out = eng.step(rows, st.gvm.flat, st.glc.flat, a_m, a_c, **kw)
-    info = {k: float(out[k]) for k in _INFO_KEYS}
+        info = {k: float(out[k]) for k in _INFO_KEYS}
     gvm_stepped, glc_stepped = bool(info.pop("gvm_updated")), bool(info.pop("glc_updated"))
     if gvm_stepped:
         st.gvm.stepped()
@@ -1987,9 +2234,7 @@ class BatchedOnlineGLCLearner:
         compiled = self._compiled()
         out = None if compiled is None else compiled.step(batch, self.E, self._gvm, self._glc, self.gvm_adam,
                                                           self.glc_adam, row_mask=row_mask, **kw)
-        if out is not None:
-            out["reused_policy_forward"] = False
-        else:
+        if out is None:
             rows = _Rows(batch, self.E, self.desired, self.t_s, self.lookahead_steps, row_mask, cache, self._glc)
             out = self.engine.step(rows, self._gvm, self._glc, self.gvm_adam, self.glc_adam, **kw)
             out["reused_policy_forward"] = rows.cache is not None
@@ -2021,7 +2266,8 @@ def _batched_delta(learner: BatchedOnlineGLCLearner, v: dict[str, Tensor], recor
     learner._sync_engine()
     compiled = learner._compiled()
     if compiled is not None:
-        delta = compiled.policy(v, learner.E, learner.desired, learner.t_s, learner.lookahead_steps, learner._glc)
+        delta = compiled.policy(v, learner.E, learner.desired, learner.t_s, learner.lookahead_steps, learner._glc,
+                                record=record)
         if delta is not None:
             learner._policy_cache = None
             return delta.reshape(v["speed_m_s"].shape)
