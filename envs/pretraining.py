@@ -25,6 +25,7 @@ circuits only (never an evaluation track), at the vehicle's nominal parameters.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -81,6 +82,19 @@ def fit_gvm(learner: OnlineGLCLearner, stream: TensorDictBase, steps: int, batch
         return float(learner.gvm_loss(stream)["loss_gvm"]) if n else None
 
 
+@contextmanager
+def _fresh_adam(learner: OnlineGLCLearner, which: str, lr: float):
+    """``learner.opt_<which>`` (gvm | glc) replaced by a fresh Adam at ``lr`` inside the block, the
+    learner's own optimiser (and its state) put back after it."""
+    attr = f"opt_{which}"
+    opt = getattr(learner, attr)
+    setattr(learner, attr, torch.optim.Adam(getattr(learner, which).parameters(), lr=float(lr)))
+    try:
+        yield
+    finally:
+        setattr(learner, attr, opt)
+
+
 def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
                  dither: TensorDictBase) -> dict[str, float]:
     """Stage 1b (module doc): ``pretrain_finetune_gvm_steps`` minibatch Adam steps, a fresh Adam at
@@ -96,12 +110,8 @@ def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDic
         laps.append(record_dither(plant, params, dt_s, int(cfg.pretrain_finetune_dither_steps),
                                   track_seed=track_seed + 1, seed=seed + 1))
     laps_td = torch.cat(laps) if len(laps) > 1 else laps[0]
-    opt = learner.opt_gvm
-    learner.opt_gvm = torch.optim.Adam(learner.gvm.parameters(), lr=float(cfg.pretrain_finetune_lr_gvm))
-    try:
+    with _fresh_adam(learner, "gvm", cfg.pretrain_finetune_lr_gvm):
         loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seed)
-    finally:
-        learner.opt_gvm = opt
     with torch.no_grad():
         m = learner.gvm_loss(laps_td)
     return {"finetune_transitions": int(laps_td.shape[0]), "finetune_loss_gvm": loss,
@@ -119,25 +129,25 @@ def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, 
     env = _env(track_seed, GVMPlant(learner.gvm), params, dt_s, seed, max_steps=int(steps) + 1)
     policy = compose(make_glc_policy(learner.glc, dt_s, desired=learner.glc_loss.desired,
                                      lookahead_steps=learner.glc_loss.lookahead_steps), make_pid(dt_s=dt_s))
-    train_gvm, opt = learner.train_gvm, learner.opt_glc
+    train_gvm = learner.train_gvm
     learner.train_gvm = False
-    learner.opt_glc = torch.optim.Adam(learner.glc.parameters(), lr=float(lr_glc))
     resets = laps = 0
     d_all: list[float] = []
     try:
-        td = env.reset()
-        for _ in range(int(steps)):
-            td = policy(td)
-            td, nxt = env.step_and_maybe_reset(td)
-            learner.update(td)
-            d_all.append(float(td["next", "lateral_error_m"].abs().max()))
-            if bool(td["next", "done"].any()):
-                done_lap = bool(td["next", "lap_completed"].any())
-                laps += int(done_lap)
-                resets += int(not done_lap)
-            td = nxt
+        with _fresh_adam(learner, "glc", lr_glc):
+            td = env.reset()
+            for _ in range(int(steps)):
+                td = policy(td)
+                td, nxt = env.step_and_maybe_reset(td)
+                learner.update(td)
+                d_all.append(float(td["next", "lateral_error_m"].abs().max()))
+                if bool(td["next", "done"].any()):
+                    done_lap = bool(td["next", "lap_completed"].any())
+                    laps += int(done_lap)
+                    resets += int(not done_lap)
+                td = nxt
     finally:
-        learner.train_gvm, learner.opt_glc = train_gvm, opt
+        learner.train_gvm = train_gvm
     d = np.asarray(d_all)
     return {"steps": int(steps), "resets": resets, "laps": laps, "max_lateral_error_m": float(d.max()),
             "rmse_m": float(np.sqrt(np.mean(d * d)))}
