@@ -21,5 +21,12 @@ hydra:
   job:
     chdir: false
   callbacks:
+    # first here, so it runs last at the end of a sweep: names the failed jobs, exits 1 if any
+    sweep_summary:
+      _target_: glc_torchrl.results.SweepSummary
+    # an unwritable or already used output folder is refused before Hydra writes into it
     output_dir_check:
       _target_: glc_torchrl.results.OutputDirCheck
+    # value ranges and combinations, right after composition (a sweep checks each job in the task)
+    run_config_check:
+      _target_: envs.run_checks.RunConfigCheck

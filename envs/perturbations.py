@@ -30,6 +30,8 @@ class Perturbation:
     channel: Channel
     description: str
     edit: Callable[[TensorDictBase, torch.Tensor], None]  # (params, row mask [B] bool) -> in place
+    #: parameter keys the edit changes; a ``dynamics`` perturbation applies only to a plant that reads them
+    params: tuple[str, ...] = ()
 
 
 PERTURBATIONS: dict[str, Perturbation] = {}
@@ -53,6 +55,21 @@ def get_perturbation(name: str) -> Perturbation:
         raise PerturbationError(
             f"unknown perturbation {name!r}; valid names: {', '.join(sorted(PERTURBATIONS))}"
         ) from None
+
+
+def check_applies(names: str | Sequence[str], plant_name: str, plant_param_keys: Sequence[str]) -> None:
+    """PerturbationError if a ``dynamics`` perturbation edits only parameters the plant never reads
+    (its results would be labelled with it and equal to no perturbation). ``action`` and
+    ``observation`` perturbations act in the env, so every plant feels them."""
+    for name in dict.fromkeys([names] if isinstance(names, str) else list(names)):
+        p = get_perturbation(str(name))
+        if p.channel != "dynamics" or not p.params:
+            continue
+        if not set(p.params) & set(plant_param_keys):
+            raise PerturbationError(
+                f"perturb={p.name} ({p.description}; edits {', '.join(p.params)}) has no effect on "
+                f"plant={plant_name}, which does not read {', '.join(p.params)}; use a plant that models it "
+                "(dynamic or commonroad_mb)")
 
 
 def apply_perturbations(params: TensorDictBase, names: str | Sequence[str], rows: torch.Tensor | None = None) -> TensorDictBase:
@@ -101,17 +118,19 @@ def _set(key: str, value: float) -> Callable[[TensorDictBase, torch.Tensor], Non
 register_perturbation(Perturbation("none", "action", "no perturbation", lambda params, mask: None))
 register_perturbation(
     Perturbation("D1", "action", "paper D1: +2.5 deg added to the commanded steer (wheel misalignment)",
-                 _add("steer_offset_rad", math.radians(2.5)))
+                 _add("steer_offset_rad", math.radians(2.5)), params=("steer_offset_rad",))
 )
 register_perturbation(
     Perturbation("D1neg", "action", "paper D1 with the other sign: -2.5 deg steering offset",
-                 _add("steer_offset_rad", -math.radians(2.5)))
+                 _add("steer_offset_rad", -math.radians(2.5)), params=("steer_offset_rad",))
 )
 register_perturbation(
-    Perturbation("D2", "dynamics", "paper D2: tire-road friction halved from the start", _scale("mu", 0.5))
+    Perturbation("D2", "dynamics", "paper D2: tire-road friction halved from the start", _scale("mu", 0.5),
+                 params=("mu",))
 )
 register_perturbation(
     Perturbation("pose_noise", "observation", "Gaussian noise (0.05 m, 0.005 rad) on the observed pose",
                  lambda params, mask: (_set("pose_noise_std_m", 0.05)(params, mask),
-                                       _set("heading_noise_std_rad", 0.005)(params, mask)) and None)
+                                       _set("heading_noise_std_rad", 0.005)(params, mask)) and None,
+                 params=("pose_noise_std_m", "heading_noise_std_rad"))
 )

@@ -22,10 +22,14 @@ from dataclasses import dataclass
 import torch
 
 from glc_torchrl.tracks import Track
+from glc_torchrl.validation import in_range
 
 #: Columns of a waypoint row (``ReferenceTrajectory.waypoints[..., i]``).
 REF_COLUMNS = ("x_m", "y_m", "heading_rad", "speed_m_s", "curvature_1_m", "s_m")
 REF_X, REF_Y, REF_HEADING, REF_SPEED, REF_CURVATURE, REF_S = range(6)
+
+#: Most waypoints one reference lap may have (about 28 h of driving at t_s = 0.1 s).
+MAX_LAP_WAYPOINTS = 1_000_000
 
 #: The paper's straight / turn boundary (|kappa| below it is straight), 1/m.
 STRAIGHT_CURVATURE_1_M = 0.03
@@ -35,10 +39,11 @@ STRAIGHT_CURVATURE_1_M = 0.03
 class SpeedProfileConfig:
     """The reference speed profile (also the `reference` section of the run config)."""
 
-    v_max_m_s: float = 10.0  # the paper's autopilot limit
-    a_lat_max_m_s2: float = 4.0
-    a_long_max_m_s2: float = 2.0
-    a_brake_max_m_s2: float = 3.0
+    # Lower bounds keep a lap finite: at 0.001 m/s a 5 km lap is 50 million waypoints.
+    v_max_m_s: float = in_range(10.0, "[0.5, 150]", "m/s")  # the paper's autopilot limit
+    a_lat_max_m_s2: float = in_range(4.0, "[0.05, 50]", "m/s^2")
+    a_long_max_m_s2: float = in_range(2.0, "[0.05, 50]", "m/s^2")
+    a_brake_max_m_s2: float = in_range(3.0, "[0.05, 50]", "m/s^2")
 
 
 def speed_profile(track: Track, cfg: SpeedProfileConfig) -> torch.Tensor:
@@ -128,6 +133,12 @@ def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, dt_s
                     extra_laps: float = 1.0) -> ReferenceTrajectory:
     """Speed profile + time parameterisation every ``dt_s`` over one lap plus ``extra_laps``."""
     cfg = cfg or SpeedProfileConfig()
+    if not (dt_s > 0 and math.isfinite(dt_s)):
+        raise ValueError(f"reference: dt_s = {dt_s} must be a positive number of seconds")
+    for name in ("v_max_m_s", "a_lat_max_m_s2", "a_long_max_m_s2", "a_brake_max_m_s2"):
+        value = getattr(cfg, name)
+        if not (value > 0 and math.isfinite(value)):
+            raise ValueError(f"reference.{name} = {value} must be a positive number")
     v = speed_profile(track, cfg)
     n = v.shape[0]
     length = float(track.length_m)
@@ -140,6 +151,10 @@ def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, dt_s
     t_nodes = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(dt_all, 0)])
     s_nodes = torch.arange(laps * n + 1, dtype=torch.float64) * ds
     lap_time = float(t_nodes[n])
+    if lap_time / dt_s > MAX_LAP_WAYPOINTS:  # refuse before allocating them
+        raise ValueError(f"reference: one lap of {track.name!r} takes {lap_time:.4g} s at this speed profile, "
+                         f"{lap_time / dt_s:.3g} waypoints of dt_s = {dt_s} s (at most {MAX_LAP_WAYPOINTS:.0e}); "
+                         "raise reference.v_max_m_s / a_lat_max_m_s2 or env.dt_s")
     t_wp = torch.arange(0.0, float(t_nodes[-1]), dt_s, dtype=torch.float64)
     s_wp = _interp(t_wp, t_nodes, s_nodes)
     # Keep one lap plus extra_laps of waypoints.

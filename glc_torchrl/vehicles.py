@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -94,6 +94,40 @@ class VehicleParams:
 PARAM_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(VehicleParams) if f.name != "name")
 #: Keys ``make_params`` adds that are not vehicle properties (edited by perturbations, read by the env).
 EXTRA_PARAM_KEYS: tuple[str, ...] = ("steer_offset_rad",)
+
+#: Valid range of each VehicleParams field (interval notation, glc_torchrl.validation.Range): what a
+#: ``vehicle.overrides`` value must satisfy. Wide physical bounds: they refuse nonsense (a negative
+#: mass, a friction of 50), not unusual cars.
+PARAM_RANGES: dict[str, str] = {
+    "mass_kg": "[100, 50000]", "yaw_inertia_kg_m2": "(0, 1e6]", "wheelbase_m": "[0.5, 20]",
+    "lf_m": "(0, 20)", "lr_m": "(0, 20)", "h_cg_m": "(0, 5]", "track_front_m": "(0, 5]",
+    "track_rear_m": "(0, 5]", "wheel_radius_m": "(0, 2]", "drag_coef": "[0, 5]", "frontal_area_m2": "[0, 30]",
+    "rolling_resistance": "[0, 0.5]", "steer_max_rad": "(0, 1.5707963267948966)",
+    "steer_rate_max_rad_s": "(0, inf)", "steer_time_constant_s": "[0, 10]", "mu": "(0, 3]",
+    "tire_Ky": "(0, 200]", "tire_Cy": "(0, 3]", "tire_Ey": "[-10, 1]", "tire_Kx": "(0, 200]",
+    "tire_Cx": "(0, 3]", "tire_Ex": "[-10, 1]", "max_brake_decel_m_s2": "(0, 50]",
+    "max_drive_force_n": "(0, 1e6]", "drive_split_front": "[0, 1]", "brake_split_front": "[0, 1]",
+    "commonroad_id": "[1, 3]",
+}
+
+
+def override_errors(overrides: dict[str, Any], prefix: str = "") -> list[str]:
+    """One message per override that is not a VehicleParams field or lies outside PARAM_RANGES."""
+    from glc_torchrl.validation import Range
+
+    names = sorted(PARAM_RANGES)
+    errors = []
+    for key, value in overrides.items():
+        if key not in PARAM_RANGES:
+            errors.append(f"{prefix}{key}: unknown VehicleParams field; valid fields: {', '.join(names)}")
+            continue
+        rng = Range(PARAM_RANGES[key])
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            errors.append(f"{prefix}{key} = {value!r} is not a number")
+        elif not rng.contains(value):
+            errors.append(rng.error(f"{prefix}{key}", value))
+    return errors
+
 
 # --- the CommonRoad tire (identical in parameters_vehicle1/2/3: parameters_tire.yaml) -----------------
 # Lateral p_cy1 1.3507, p_dy1 1.0489, p_ey1 -0.0074722, p_ky1 -21.92 (sign: CommonRoad's frame);
@@ -242,15 +276,10 @@ def with_overrides(vehicle: VehicleParams | str, **overrides: float) -> VehicleP
     """
     if isinstance(vehicle, str):
         vehicle = get_vehicle(vehicle)
-    names = {f.name for f in dataclasses.fields(VehicleParams)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise ValueError(f"unknown VehicleParams field(s) {unknown}; valid fields: {', '.join(sorted(names))}")
-    kw = {k: (v if k == "name" else int(v) if k == "commonroad_id" else float(v)) for k, v in overrides.items()}
-    bad = sorted(k for k, v in kw.items() if isinstance(v, float) and not math.isfinite(v))
-    if bad:
-        raise ValueError(f"vehicle {vehicle.name!r}: override(s) {bad} must be finite numbers, got "
-                         + ", ".join(f"{k}={kw[k]}" for k in bad))
+    errors = override_errors(overrides)
+    if errors:
+        raise ValueError(f"vehicle {vehicle.name!r}: " + "; ".join(errors))
+    kw = {k: (int(v) if k == "commonroad_id" else float(v)) for k, v in overrides.items()}
     if "wheelbase_m" in kw and "lf_m" not in kw and "lr_m" not in kw:
         s = kw["wheelbase_m"] / vehicle.wheelbase_m
         kw["lf_m"], kw["lr_m"] = vehicle.lf_m * s, kw["wheelbase_m"] - vehicle.lf_m * s

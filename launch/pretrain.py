@@ -30,13 +30,16 @@ import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
 from envs.builders import (  # noqa: E402
     glc_checkpoint_path, make_glc_learner, make_perturbed_params, make_plant, make_vehicle,
 )
-from launch.run import USER_ERRORS  # noqa: E402
+from envs.run_checks import check_run_config  # noqa: E402
+from glc_torchrl.results import write_failure_json, write_results_json  # noqa: E402
+from launch.run import USER_ERRORS, job_context  # noqa: E402
 
 
 def pretrain(cfg: DictConfig, force: bool = False) -> dict:
     """Write (or, with ``force``, rewrite) the checkpoint of ``cfg``; returns a summary dict."""
     if cfg.controller.name != "glc":
         raise ValueError(f"pretrain: controller must be glc, got {cfg.controller.name!r} (use controller=glc)")
+    check_run_config(cfg)
     torch.set_num_threads(max(1, int(cfg.run.num_threads)))
     vehicle = make_vehicle(cfg.vehicle)
     plant = make_plant(cfg.plant)
@@ -57,13 +60,23 @@ def pretrain(cfg: DictConfig, force: bool = False) -> dict:
 def main(cfg: DictConfig) -> float:
     with open_dict(cfg):
         force = bool(cfg.get("force", False))
+    out_dir, in_sweep, label = job_context()
+    prefix = f"{label}: " if label else ""
     try:
         res = pretrain(cfg, force=force)
-    except USER_ERRORS as e:
-        if os.environ.get("GLC_DEBUG"):
+    except Exception as e:  # noqa: BLE001  (in a sweep the other jobs go on; SweepSummary names this one)
+        user = isinstance(e, USER_ERRORS)
+        write_failure_json(out_dir, {"status": "failed", "error": str(e), "error_type": type(e).__name__,
+                                     "job": label})
+        if os.environ.get("GLC_DEBUG") and not in_sweep:
             raise
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {prefix}{e}", file=sys.stderr)
+        if in_sweep:
+            return float("nan")
+        if not user:
+            raise
         raise SystemExit(2) from None
+    write_results_json(Path(out_dir) / "pretrain.json", res)
     print(f"{res['variant']} GVM+GLC for {res['vehicle']} on {res['plant']}: {res['source']} in "
           f"{res['wall_s']:.1f} s -> {res['checkpoint']}")
     return float(res["wall_s"])

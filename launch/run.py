@@ -9,10 +9,14 @@ overall lateral RMSE (m) for sweepers.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
+import signal
 import sys
+import threading
 import time
+import traceback
 from pathlib import Path
 
 # `python launch/run.py` puts launch/ first on sys.path; the project root must be importable too.
@@ -30,19 +34,72 @@ import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
 from envs.builders import (  # noqa: E402
     make_env, make_perturbed_params, make_plant, make_policy, make_reference, make_track, make_vehicle,
 )
+from envs.run_checks import check_run_config  # noqa: E402
 from envs.track_env import TERMINATION_REASONS  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
 from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
 from glc_torchrl.reference import REF_HEADING, REF_X, REF_Y, segment_is_turn  # noqa: E402
-from glc_torchrl.results import check_writable_dir, write_results_json, write_trace_csv  # noqa: E402
+from glc_torchrl.results import (  # noqa: E402
+    check_fresh_dir, check_writable_dir, write_failure_json, write_results_json, write_trace_csv,
+)
 
 #: Errors that are the user's input, reported as one clear line (no traceback).
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileNotFoundError, OSError)
 
 
+class RunInterrupted(BaseException):
+    """SIGINT or SIGTERM arrived (a BaseException, like KeyboardInterrupt: no library's ``except
+    Exception`` swallows it). The run writes what it drove; the process exits with 128 + signum."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGINT and SIGTERM (what SLURM / Ray send) raise RunInterrupted in the main thread while the
+    block runs; the previous handlers come back after it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise RunInterrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """While the outputs of an interrupted run are written, a second signal is noted, not obeyed
+    (an interrupted write would lose the run)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, lambda signum, frame: None) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
-    """Drive one episode (lap) per env and write the outputs into ``out_dir``; returns results."""
+    """Drive one episode (lap) per env and write the outputs into ``out_dir``; returns results.
+
+    SIGINT / SIGTERM during the lap end it early: the outputs are written with
+    ``terminated_reason = "interrupted"`` and ``interrupt_signal`` (the caller exits non-zero). An
+    error during the lap also writes what was driven (``terminated_reason = "error"``), then raises.
+    """
+    check_run_config(cfg)  # every value in range, no inapplicable combination: before any work
     out = check_writable_dir(out_dir)  # refuse an unwritable path before any work
+    check_fresh_dir(out)  # and a folder that holds another run's outputs
     torch.manual_seed(cfg.run.seed)
     torch.set_num_threads(max(1, int(cfg.run.num_threads)))
 
@@ -76,10 +133,11 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     )
     mcap = _open_mcap(cfg, out, track) if cfg.logger.mcap else None
     recorder = _Recorder(B)
-    interrupted = False
+    interrupt: RunInterrupted | None = None
+    error: Exception | None = None
     t_start = time.perf_counter()
     try:
-        with _progress(cfg, reference.lap_waypoints) as bar:
+        with _signals_interrupt(), _progress(cfg, reference.lap_waypoints) as bar:
             for batch in collector:
                 for learner in learners:  # the GVM then the GLC learn from this transition
                     learner.online_update(batch)
@@ -87,28 +145,51 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
                 bar.update(n_new)
                 if recorder.all_done:
                     break
-    except KeyboardInterrupt:
-        interrupted = True  # keep what was driven so far: it is written below
-    finally:
-        collector.shutdown()
-        if mcap is not None:
-            mcap.close()
-    wall_s = time.perf_counter() - t_start
+    except RunInterrupted as e:
+        interrupt = e  # keep what was driven so far: it is written below
+    except KeyboardInterrupt:  # SIGINT where no handler could be installed (not the main thread)
+        interrupt = RunInterrupted(signal.SIGINT)
+    except Exception as e:  # noqa: BLE001  (written below, then raised: a failure loses nothing driven)
+        error = e
+    with _signals_deferred():
+        try:
+            collector.shutdown()
+        finally:
+            if mcap is not None:
+                mcap.close()
+        wall_s = time.perf_counter() - t_start
+        results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, reference, row_perturbs)
+    if error is not None:
+        raise error
+    return results
 
+
+def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, reference, row_perturbs) -> dict:
+    interrupted = interrupt is not None or error is not None
     trace = recorder.trace(row=0)
     results = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+    _mark_end(results, trace, interrupt, error)
     _merge_run_stats(results, policy)
-    if B > 1:
-        results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(B)]
+    if env.batch_size[0] > 1:
+        results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(env.batch_size[0])]
     if row_perturbs:
-        results = _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupted, reference, results,
-                                   row_perturbs)
-        return results
+        return _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupt, error, reference, results,
+                                row_perturbs)
     if cfg.logger.trace_csv:
         write_trace_csv(out / "trace.csv", trace)
     if cfg.logger.results_json:
         write_results_json(out / "results.json", results)
     return results
+
+
+def _mark_end(results: dict, trace: dict, interrupt, error) -> None:
+    """An interrupted or failed lap: the reason, the signal or the error (a lap that completed
+    before the signal keeps its own reason)."""
+    if interrupt is not None:
+        results["interrupt_signal"] = str(interrupt)
+    if error is not None and not trace["_done"]:
+        results["terminated_reason"] = "error"
+        results["error"] = f"{type(error).__name__}: {error}"
 
 
 class _Recorder:
@@ -221,7 +302,8 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
     }
 
 
-def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupted, reference, results, names) -> dict:
+def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, reference, results,
+                     names) -> dict:
     """Batched mode: row i is the cell (controller, track, ``names[i]``, vehicle, plant); its
     results.json and trace.csv go to ``rows/<i>_<name>/`` as a one-job-per-cell run would write them
     (per-row learner statistics where the policy reports them under ``gvm.rows``). The job's
@@ -231,7 +313,8 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupted,
     index, cells = [], []
     for i, name in enumerate(names):
         trace = recorder.trace(row=i)
-        cell = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+        cell = _results(cfg, env, trace, policy, wall_s, interrupt is not None or error is not None, reference)
+        _mark_end(cell, trace, interrupt, error)
         cell["perturb"] = str(name)
         _merge_run_stats(cell, policy)
         rows = (cell.get("gvm") or {}).get("rows")
@@ -246,7 +329,8 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupted,
         cells.append(cell)
         index.append({"row": i, "perturb": str(name), "dir": str(row_dir.relative_to(out)),
                       "terminated_reason": cell["terminated_reason"]})
-    (out / "batch_index.json").write_text(json.dumps({"rows": index, "wall_s": wall_s}, indent=2))
+    write_results_json(out / "batch_index.json", {"rows": index, "wall_s": wall_s,
+                                                  "terminated_reason": results["terminated_reason"]})
     results["rows"] = index
     results["cells"] = cells
     return results
@@ -328,22 +412,67 @@ def print_summary(res: dict) -> None:
               f"solver failures {mpc.get('solver_failures')}, fallbacks {mpc.get('fallbacks')}")
 
 
-@hydra.main(version_base=None, config_path="../conf", config_name="config")
-def main(cfg: DictConfig) -> float:
-    out_dir = HydraConfig.get().runtime.output_dir
+def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, summary) -> float:
+    """``run`` as a Hydra job: errors become one line and ``failure.json``, signals an exit status.
+
+    - a user error (bad value, missing file): ``error: <job>: <what is wrong>``, exit status 2;
+    - any other error: the same line and the traceback, exit status 1;
+    - SIGINT / SIGTERM: what was driven is written (``terminated_reason: interrupted``), exit
+      status 128 + signum (130, 143).
+
+    In a sweep a failed job returns NaN instead of exiting, so that the jobs beside it run and keep
+    their outputs (a SystemExit inside a joblib worker ends the whole sweep); the sweep's summary
+    (``glc_torchrl.results.SweepSummary``) names it and the sweep exits 1.
+    """
+    prefix = f"{job_label}: " if job_label else ""
     try:
         res = run(cfg, out_dir)
-    except USER_ERRORS as e:
-        if os.environ.get("GLC_DEBUG"):  # the full traceback, for developers
+    except (RunInterrupted, KeyboardInterrupt) as e:  # before anything was driven
+        name = str(e) if isinstance(e, RunInterrupted) else "SIGINT"
+        write_failure_json(out_dir, {"status": "interrupted", "error": f"{name} before the lap started",
+                                     "job": job_label})
+        print(f"error: {prefix}interrupted by {name} before the lap started", file=sys.stderr)
+        raise SystemExit(128 + int(getattr(signal.Signals, name))) from None
+    except Exception as e:  # noqa: BLE001
+        user = isinstance(e, USER_ERRORS)
+        write_failure_json(out_dir, {"status": "failed", "error": f"{e}" if user else f"{type(e).__name__}: {e}",
+                                     "error_type": type(e).__name__, "job": job_label,
+                                     "traceback": traceback.format_exc()})
+        if os.environ.get("GLC_DEBUG") and not in_sweep:  # the full traceback, for developers
             raise
-        print(f"error: {e}", file=sys.stderr)
-        print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
-        raise SystemExit(2) from None
+        print(f"error: {prefix}{e}" if user else f"error: {prefix}{type(e).__name__}: {e}", file=sys.stderr)
+        if not user:
+            traceback.print_exc()
+        elif not in_sweep:
+            print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
+        if in_sweep:
+            return float("nan")
+        raise SystemExit(2 if user else 1) from None
     for cell in res.get("cells") or [res]:
-        print_summary(cell)
+        summary(cell)
     print(f"outputs: {out_dir}")
+    if res.get("interrupt_signal"):
+        name = res["interrupt_signal"]
+        print(f"error: {prefix}interrupted by {name} after {res['steps']} steps; outputs written", file=sys.stderr)
+        raise SystemExit(128 + int(getattr(signal.Signals, name)))
     rmse = res["metrics"]["overall"]["rmse_m"]
     return float("inf") if rmse is None else float(rmse)
+
+
+def job_context() -> tuple[str, bool, str]:
+    """(output folder, in a sweep, a label naming the job: its number and overrides)."""
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
+    in_sweep = hc.mode == RunMode.MULTIRUN
+    label = f"job {hc.job.num} ({' '.join(hc.overrides.task)})" if in_sweep else ""
+    return hc.runtime.output_dir, in_sweep, label
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    out_dir, in_sweep, label = job_context()
+    return run_job(cfg, out_dir, in_sweep=in_sweep, job_label=label, summary=print_summary)
 
 
 if __name__ == "__main__":

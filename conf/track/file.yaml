@@ -3,4 +3,4 @@ defaults:
   - schema_track
   - _self_
 name: file
-path: ???
+path: null  # required: launch/run.py refuses track=file without it

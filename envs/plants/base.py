@@ -37,6 +37,9 @@ class Plant:
     name: str = "plant"
     state_dim: int = 0
     state_names: tuple[str, ...] = ()
+    #: Keys of the parameter TensorDict the plant reads; a ``dynamics`` perturbation that edits
+    #: none of them would do nothing, and is refused (``envs.perturbations.check_applies``).
+    param_keys: tuple[str, ...] = ()
     #: True: ``TrackEnv`` calls ``step(..., observation=td)`` with the observation at step k (a
     #: learned model whose inputs are in track coordinates, ``envs.plants.gvm.GVMPlant``).
     needs_observation: bool = False

@@ -108,6 +108,7 @@ class CommonRoadMBPlant(Plant):
     """
 
     name = "commonroad_mb"
+    param_keys = _KEYS
     state_dim = 29
     state_names = ("x_m", "y_m", "steer_rad", "vx_m_s", "yaw_rad", "yaw_rate_rad_s", "roll_rad",
                    "roll_rate_rad_s", "pitch_rad", "pitch_rate_rad_s", "vy_m_s", "z_m", "vz_m_s",

@@ -128,6 +128,7 @@ class DynamicPlant(Plant):
     """
 
     name = "dynamic"
+    param_keys = _KEYS
     state_dim = 7
     state_names = ("x_m", "y_m", "yaw_rad", "vx_m_s", "vy_m_s", "yaw_rate_rad_s", "steer_rad")
 

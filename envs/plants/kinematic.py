@@ -62,6 +62,7 @@ class KinematicPlant(Plant):
     """
 
     name = "kinematic"
+    param_keys = _KEYS
     state_dim = 5
     state_names = ("x_m", "y_m", "heading_rad", "speed_m_s", "steer_rad")
 

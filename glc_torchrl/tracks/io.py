@@ -170,6 +170,8 @@ def read_tumftm_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _load_file(path: Path, *, name: str, ds_m: float, default_width_m: float, kind: str | None = None) -> Track:
+    if path.is_dir():
+        raise TrackError(f"track file {path} is a folder; give a .geojson, .csv or .xodr file in it")
     if not path.is_file():
         raise TrackError(f"track file {path} does not exist")
     suffix = (kind or path.suffix.lower().lstrip("."))
@@ -243,6 +245,8 @@ def load_track(
     looks_like_path = path.suffix != "" or os.sep in text or (os.altsep and os.altsep in text)
     if not looks_like_path:
         raise TrackError(f"unknown track {text!r}; valid names: {', '.join(TRACK_NAMES)} (or a path to a .geojson/.csv/.xodr file)")
+    if path.is_dir():
+        raise TrackError(f"track file {path} is a folder; give a .geojson, .csv or .xodr file in it")
     if not path.is_file():
         raise TrackError(f"track file {path} does not exist")
     return _load_file(path, name=path.stem, ds_m=ds_m, default_width_m=default_width_m)

@@ -1,0 +1,87 @@
+"""Checks of a composed run config, made before any work: value ranges and inapplicable combinations.
+
+``check_run_config(cfg)`` raises one ``ConfigValueError`` (a ValueError) naming every problem:
+
+- a numeric field outside its declared range (``glc_torchrl.validation``), a vehicle override
+  outside ``glc_torchrl.vehicles.PARAM_RANGES``, a required value left unset;
+- ``track=file`` without ``track.path``, a ``track.path`` that is a folder or does not exist;
+- a perturbation that the plant cannot feel (``perturb=D2`` edits the tire friction, which the
+  ``kinematic`` plant does not model);
+- an MPC horizon longer than the reference window the env provides.
+
+:class:`RunConfigCheck` is the Hydra callback (``conf/config.yaml``) that runs it right after
+composition, before Hydra creates the output folder: a refused run leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from envs.perturbations import PerturbationError, check_applies
+from envs.plants import PLANTS, plant_class
+from glc_torchrl.validation import ConfigValueError, check_config
+
+try:  # Hydra is a dependency of the launchers, not of the library's core
+    from hydra.experimental.callback import Callback as _HydraCallback
+except ImportError:  # pragma: no cover
+    _HydraCallback = object
+
+__all__ = ["check_run_config", "RunConfigCheck"]
+
+
+def _combination_errors(cfg: Any) -> list[str]:
+    errors = []
+    track = cfg.get("track")
+    if track is not None and str(track.get("name")) == "file" and not track.get("path"):
+        errors.append("track=file needs a file: add track.path=/path/to/circuit.geojson (or .csv, .xodr)")
+    elif track is not None and track.get("path"):
+        path = Path(str(track.path)).expanduser()
+        if path.is_dir():
+            errors.append(f"track.path = {str(path)!r} is a folder; give a .geojson, .csv or .xodr file")
+        elif not path.is_file():
+            errors.append(f"track.path = {str(path)!r}: track file {path} does not exist")
+    plant = str(cfg.plant.name) if cfg.get("plant") is not None else None
+    names = list(cfg.run.get("row_perturbs") or []) if cfg.get("run") is not None else []
+    if not names and cfg.get("perturb") is not None:
+        names = [str(cfg.perturb.name)]
+    if plant in PLANTS and names:
+        try:
+            check_applies(names, plant, plant_class(plant).param_keys)
+        except PerturbationError as e:  # an unknown name is reported by make_perturbed_params
+            if "unknown perturbation" not in str(e):
+                errors.append(str(e))
+    controller, env = cfg.get("controller"), cfg.get("env")
+    if controller is not None and env is not None and str(controller.get("name")) == "mpc":
+        if int(controller.horizon) > int(env.horizon):
+            errors.append(f"controller.horizon = {controller.horizon} is longer than env.horizon = {env.horizon}, "
+                          "the reference waypoints the env provides: lower it or raise env.horizon")
+    return errors
+
+
+def check_run_config(cfg: Any) -> None:
+    """ConfigValueError listing every out-of-range value and inapplicable combination of ``cfg``."""
+    errors = []
+    try:
+        check_config(cfg)
+    except ConfigValueError as e:
+        errors.append(str(e))
+    errors.extend(_combination_errors(cfg))
+    if errors:
+        raise ConfigValueError("; ".join(errors))
+
+
+class RunConfigCheck(_HydraCallback):
+    """Hydra callback: refuse a single run's bad config right after composition (nothing is written).
+
+    A sweep's jobs are checked one by one in the task (``launch/run.py``): a bad job is refused and
+    recorded in its folder, and the jobs beside it run.
+    """
+
+    def on_run_start(self, config, **kwargs) -> None:
+        try:
+            check_run_config(config)
+        except ConfigValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None

@@ -1,0 +1,233 @@
+"""Runs that lose nothing: declared value ranges checked at composition, refused combinations,
+SIGINT / SIGTERM, a failing job in a sweep, a reused output folder (issue 11, part 2)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+
+import glc_torchrl.config as config
+from envs.run_checks import check_run_config
+from glc_torchrl.reference import SpeedProfileConfig
+from glc_torchrl.validation import ConfigValueError, Range, field_range, numeric_fields
+from glc_torchrl.vehicles import PARAM_KEYS, PARAM_RANGES
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+
+#: config section -> (schema, overrides that select it)
+SECTIONS = {
+    "track": (config.TrackConfig, []), "vehicle": (config.VehicleConfig, []), "plant": (config.PlantConfig, []),
+    "perturb": (config.PerturbConfig, []), "run": (config.RunConfig, []), "logger": (config.LoggerConfig, []),
+    "reference": (SpeedProfileConfig, []), "env": (config.EnvConfig, []),
+    **{f"controller[{name}]": (schema, [f"controller={name}"]) for name, schema in config.CONTROLLER_SCHEMAS.items()},
+}
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        return compose(config_name="config", overrides=overrides)
+
+
+def _outside(rng: Range, is_int: bool) -> list:
+    """Values just outside ``rng`` (the open bound itself, below / above a bound), and nan for floats."""
+    lo, hi, lo_closed, hi_closed = rng.bounds
+    out = []
+    if math.isfinite(lo):
+        out.append(lo - 1 if lo_closed or is_int else lo)
+    if math.isfinite(hi):
+        out.append(hi + 1 if hi_closed or is_int else hi)
+    if not is_int:
+        out.append(float("nan"))
+    return [int(v) if is_int else v for v in out]
+
+
+def _fmt(v) -> str:
+    return "nan" if isinstance(v, float) and math.isnan(v) else repr(v)
+
+
+def test_every_numeric_field_declares_a_range():
+    for section, (schema, _) in SECTIONS.items():
+        fields = list(numeric_fields(schema))
+        for name, f, _tp in fields:
+            assert field_range(f) is not None, f"{section}.{name} has no declared range"
+            assert f.default is None or field_range(f).contains(f.default), f"{section}.{name}: default out of range"
+    assert set(PARAM_RANGES) == set(PARAM_KEYS), "every VehicleParams field has a range"
+
+
+@pytest.mark.parametrize("section", sorted(SECTIONS))
+def test_out_of_range_value_of_every_numeric_field_is_refused_at_composition(section):
+    schema, select = SECTIONS[section]
+    prefix = section.split("[")[0]
+    check_run_config(_compose(select))  # the defaults are valid
+    checked = 0
+    for name, f, tp in numeric_fields(schema):
+        is_int = tp is int or (tp not in (float,) and int in getattr(tp, "__args__", ()))
+        for bad in _outside(field_range(f), is_int):
+            cfg = _compose([*select, f"{prefix}.{name}={_fmt(bad)}"])
+            with pytest.raises(ConfigValueError) as e:
+                check_run_config(cfg)
+            msg = str(e.value)
+            assert f"{prefix}.{name} = " in msg and field_range(f).text in msg, msg
+            assert "\n" not in msg
+            checked += 1
+    assert checked > 0 or not list(numeric_fields(schema))
+
+
+def test_vehicle_overrides_are_range_checked_and_the_documented_syntax_works():
+    from envs import builders
+
+    cfg = _compose(["+vehicle.overrides.mass_kg=1500"])  # the syntax in glc_torchrl/config.py
+    check_run_config(cfg)
+    assert builders.make_vehicle(cfg.vehicle).mass_kg == 1500
+    for key, text in PARAM_RANGES.items():
+        bad = _outside(Range(text), key == "commonroad_id")[0]
+        with pytest.raises(ConfigValueError, match=f"vehicle.overrides.{key} = "):
+            check_run_config(_compose([f"+vehicle.overrides.{key}={_fmt(bad)}"]))
+        with pytest.raises(ValueError, match=key):
+            builders.make_vehicle(_compose([f"+vehicle.overrides.{key}={_fmt(bad)}"]).vehicle)
+
+
+def test_perturbation_the_plant_cannot_feel_is_refused():
+    from envs.perturbations import PerturbationError, check_applies
+    from envs.plants import PLANTS, plant_class
+
+    with pytest.raises(ConfigValueError, match="perturb=D2 .* plant=kinematic"):
+        check_run_config(_compose(["perturb=D2", "plant=kinematic"]))
+    with pytest.raises(ConfigValueError, match="plant=kinematic"):
+        check_run_config(_compose(["run.row_perturbs=[none,D1,D2]", "plant=kinematic"]))
+    for plant in PLANTS:  # D1 (action channel) and pose noise (observation) act in the env: every plant
+        check_applies(["none", "D1", "D1neg", "pose_noise"], plant, plant_class(plant).param_keys)
+    for plant in ("dynamic", "commonroad_mb"):
+        check_applies("D2", plant, plant_class(plant).param_keys)
+    with pytest.raises(PerturbationError):
+        check_applies("D2", "kinematic", plant_class("kinematic").param_keys)
+
+
+def test_reference_refuses_a_lap_too_slow_to_allocate(stadium_track):
+    from glc_torchrl.reference import build_reference
+
+    with pytest.raises(ValueError, match="v_max_m_s"):
+        build_reference(stadium_track, SpeedProfileConfig(v_max_m_s=0.0))
+    with pytest.raises(ValueError, match="waypoints"):  # in range per field, but 10^7 waypoints a lap
+        build_reference(stadium_track, SpeedProfileConfig(v_max_m_s=0.5), dt_s=1e-4)
+
+
+def _cli(args, cwd, tracks_dir, **kw):
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    env.pop("GLC_DEBUG", None)
+    return subprocess.run([sys.executable, str(ROOT / "launch" / "run.py"), *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300, **kw)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["reference.v_max_m_s=0"], "reference.v_max_m_s = 0.0 is out of range: must be in [0.5, 150] m/s"),
+    (["env.dt_s=0"], "env.dt_s = 0.0 is out of range: must be in (0, 1] s"),
+    (["env.dt_s=-0.1"], "env.dt_s = -0.1 is out of range"),
+    (["run.batch_size=0"], "run.batch_size = 0 is out of range: must be in [1, 1000000]"),
+    (["run.max_steps=-5"], "run.max_steps = -5 is out of range"),
+    (["track=file"], "track=file needs a file: add track.path="),
+    (["track=file", "track.path={folder}"], "is a folder"),
+    (["+vehicle.overrides.mass_kg=-1"], "vehicle.overrides.mass_kg = -1.0 is out of range: must be in [100, 50000]"),
+    (["perturb=D2", "plant=kinematic"], "has no effect on plant=kinematic"),
+])
+def test_cli_refuses_bad_values_in_one_line_before_writing_anything(tmp_path, tracks_dir, args, needle):
+    out = tmp_path / "out"
+    p = _cli([a.format(folder=tracks_dir) for a in args] + [f"hydra.run.dir={out}"], tmp_path, tracks_dir)
+    assert p.returncode == 2, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert lines and lines[0].startswith("error: ") and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+    assert not out.exists()  # refused at composition: Hydra made no folder
+
+
+def test_reused_output_folder_is_refused_before_anything_is_written(tmp_path, tracks_dir):
+    out = tmp_path / "out"
+    base = ["track=kyalami", "run=quick", "run.max_steps=20", f"hydra.run.dir={out}"]
+    first = _cli([*base, "logger.mcap=false"], tmp_path, tracks_dir)
+    assert first.returncode == 0, first.stderr
+    before = {p.name: p.read_bytes() for p in [out / "results.json", out / "trace.csv", out / ".hydra" / "config.yaml"]}
+    for extra in (["logger.mcap=false", "perturb=D1"], ["perturb=D1"]):  # MCAP off and on
+        again = _cli([*base, *extra], tmp_path, tracks_dir)
+        assert again.returncode == 2
+        assert f"output folder '{out}' already holds a run" in again.stderr and "Traceback" not in again.stderr
+        after = {p.name: p.read_bytes() for p in [out / "results.json", out / "trace.csv", out / ".hydra" / "config.yaml"]}
+        assert after == before and not (out / "run.mcap").exists()
+
+    from glc_torchrl.results import OutputInUseError
+    from launch.run import run
+
+    with pytest.raises(OutputInUseError, match="already holds a run"):  # the function refuses too
+        run(_compose(["track=kyalami", "run=quick", "run.max_steps=20"]), out)
+
+    sweep = tmp_path / "sweep"
+    args = ["-m", "track=kyalami", "run=quick", "run.max_steps=10", "logger=results_only", f"hydra.sweep.dir={sweep}"]
+    assert _cli(args, tmp_path, tracks_dir).returncode == 0
+    again = _cli(args, tmp_path, tracks_dir)
+    assert again.returncode == 2 and "already holds a sweep" in again.stderr
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_signal_ends_run_cleanly_with_outputs_and_nonzero_exit(tmp_path, tracks_dir, sig, code):
+    """What a scheduler (SLURM, Ray) sends, and Ctrl-C: results.json with the reason and the signal,
+    trace.csv of every step recorded, a finalized MCAP, exit status 128 + signum."""
+    from mcap.reader import make_reader
+
+    out = tmp_path / "out"
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    # commonroad_mb: a lap takes over a minute, so the signal lands mid-lap on a fast machine too
+    proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "track=kyalami", "run.progress=false",
+                             "plant=commonroad_mb", f"hydra.run.dir={out}"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # an ignored signal is inherited (a joblib sweep may leave SIGINT ignored)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 120
+    while not (out / "run.mcap").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)  # let it drive a little
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    assert f"interrupted by {sig.name}" in err
+    res = json.loads((out / "results.json").read_text())
+    assert res["terminated_reason"] == "interrupted" and res["interrupt_signal"] == sig.name and res["steps"] > 0
+    assert len(pd.read_csv(out / "trace.csv")) == res["steps"]
+    with open(out / "run.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > res["steps"]
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "basic"])
+def test_sweep_with_a_failing_job_keeps_the_others_and_names_it(tmp_path, tracks_dir, launcher):
+    """Job 0 is refused (D2 on the kinematic plant), job 1 is healthy: job 1 runs and keeps its
+    results.json, trace.csv and MCAP; the summary names job 0 and why; the sweep exits 1."""
+    from mcap.reader import make_reader
+
+    sweep = tmp_path / "sweep"
+    p = _cli(["-m", f"hydra/launcher={launcher}", "track=kyalami", "perturb=D2", "plant=kinematic,dynamic",
+              "run=quick", "run.max_steps=30", f"hydra.sweep.dir={sweep}"], tmp_path, tracks_dir)
+    assert p.returncode == 1, p.stderr
+    good = next(sweep.glob("1_*_dynamic"))
+    bad = next(sweep.glob("0_*_kinematic"))
+    res = json.loads((good / "results.json").read_text())
+    assert res["steps"] == 30 and res["perturb"] == "D2"
+    assert len(pd.read_csv(good / "trace.csv")) == 30
+    with open(good / "run.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 0
+    failure = json.loads((bad / "failure.json").read_text())
+    assert failure["status"] == "failed" and "plant=kinematic" in failure["error"]
+    summary = json.loads((sweep / "sweep_summary.json").read_text())
+    assert (summary["completed"], summary["failed"]) == (1, 1)
+    failed_line = [ln for ln in p.stderr.splitlines() if ln.strip().startswith("failed: job 0_")]
+    assert failed_line and "plant=kinematic" in failed_line[0] and "has no effect" in failed_line[0], p.stderr
