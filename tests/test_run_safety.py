@@ -70,19 +70,21 @@ def test_every_numeric_field_declares_a_range():
 def test_out_of_range_value_of_every_numeric_field_is_refused_at_composition(section):
     schema, select = SECTIONS[section]
     prefix = section.split("[")[0]
-    check_run_config(_compose(select))  # the defaults are valid
+    fields = list(numeric_fields(schema))
     checked = 0
-    for name, f, tp in numeric_fields(schema):
-        is_int = tp is int or (tp not in (float,) and int in getattr(tp, "__args__", ()))
-        for bad in _outside(field_range(f), is_int):
-            cfg = _compose([*select, f"{prefix}.{name}={_fmt(bad)}"])
-            with pytest.raises(ConfigValueError) as e:
-                check_run_config(cfg)
-            msg = str(e.value)
-            assert f"{prefix}.{name} = " in msg and field_range(f).text in msg, msg
-            assert "\n" not in msg
-            checked += 1
-    assert checked > 0 or not list(numeric_fields(schema))
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        check_run_config(compose(config_name="config", overrides=select))  # the defaults are valid
+        for name, f, tp in fields:
+            is_int = tp is int or (tp is not float and int in getattr(tp, "__args__", ()))
+            for bad in _outside(field_range(f), is_int):
+                cfg = compose(config_name="config", overrides=[*select, f"{prefix}.{name}={_fmt(bad)}"])
+                with pytest.raises(ConfigValueError) as e:
+                    check_run_config(cfg)
+                msg = str(e.value)
+                assert f"{prefix}.{name} = " in msg and field_range(f).text in msg, msg
+                assert "\n" not in msg
+                checked += 1
+    assert checked > 0 or not fields
 
 
 def test_vehicle_overrides_are_range_checked_and_the_documented_syntax_works():
@@ -231,3 +233,28 @@ def test_sweep_with_a_failing_job_keeps_the_others_and_names_it(tmp_path, tracks
     assert (summary["completed"], summary["failed"]) == (1, 1)
     failed_line = [ln for ln in p.stderr.splitlines() if ln.strip().startswith("failed: job 0_")]
     assert failed_line and "plant=kinematic" in failed_line[0] and "has no effect" in failed_line[0], p.stderr
+
+
+def test_error_during_the_lap_writes_what_was_driven_then_raises(tmp_path, tracks_dir, monkeypatch):
+    from mcap.reader import make_reader
+
+    import launch.run as run_mod
+
+    calls = {"n": 0}
+    real_add = run_mod._Recorder.add
+
+    def add_then_fail(self, batch, mcap):
+        calls["n"] += 1
+        if calls["n"] == 3:  # a failure in the third Collector batch (a solver, a learner, a bug)
+            raise RuntimeError("boom in batch 3")
+        return real_add(self, batch, mcap)
+
+    monkeypatch.setattr(run_mod._Recorder, "add", add_then_fail)
+    cfg = _compose(["track=kyalami", "run.max_steps=100", "run.steps_per_batch=5", "run.progress=false"])
+    with pytest.raises(RuntimeError, match="boom in batch 3"):
+        run_mod.run(cfg, tmp_path)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["terminated_reason"] == "error" and "boom in batch 3" in res["error"] and res["steps"] == 10
+    assert len(pd.read_csv(tmp_path / "trace.csv")) == 10
+    with open(tmp_path / "run.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count > 0
