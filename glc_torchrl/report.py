@@ -95,8 +95,16 @@ def record_from_results(results: Mapping[str, Any], *, job_dir: str | os.PathLik
 
 def failed_record(config: Mapping[str, Any], *, job_dir: str | os.PathLike | None = None,
                   overrides: Sequence[str] | None = None, mtime: float = 0.0) -> dict:
-    """A job that left its Hydra config but no results.json (it raised, or was killed)."""
+    """A job that left its Hydra config but no results.json (it raised, or was killed); ``error``
+    is the reason its failure.json gives (None: the process died without one)."""
+    error = None
+    if job_dir is not None and (Path(job_dir) / "failure.json").is_file():
+        try:
+            error = json.loads((Path(job_dir) / "failure.json").read_text()).get("error")
+        except (OSError, ValueError, AttributeError):
+            error = "failure.json is unreadable"
     return {
+        "error": error,
         "track": _track_label(_get(config, "track", "name"), config.get("track")),
         "controller": _get(config, "controller", "name"), "perturb": _get(config, "perturb", "name"),
         "vehicle": _get(config, "vehicle", "name"), "plant": _get(config, "plant", "name"),
@@ -894,6 +902,11 @@ def write_report(folder: str | os.PathLike, *, out: str | os.PathLike | None = N
     ]
     if note:
         lines += ["", note]
+    failed = [r for r in records if r["used"] and r["status"] == "failed"]
+    if failed:
+        lines += ["", "Failed jobs:", ""]
+        lines += [f"- `{Path(r['job_dir']).name if r.get('job_dir') else '?'}` ({' '.join(r.get('overrides') or [])}): "
+                  f"{r.get('error') or 'no results.json and no failure.json (the process died)'}" for r in failed]
     lines += ["", "## Summary", ""]
     lines += summary_lines(tables) if tables else ["No run of a paper table was found.", ""]
     lines += ["## Tables", "",
