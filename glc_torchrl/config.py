@@ -80,7 +80,7 @@ class MPCConfig(ControllerConfig):
     r_rate: float = in_range(1.0, "[0, 1e6]")  # R_d on delta_k - delta_{k-1}
     steer_limit_rad: float = in_range(1.0, "(0, 1.5707963267948966)", "rad")  # |delta| <= 1 rad
     steer_rate_limit_rad_s: float = in_range(0.5, "(0, 100]", "rad/s")  # |delta_k - delta_{k-1}| <= this * t_s
-    solver: str = "qpoases"  # osqp | hpipm | qpoases | ipopt (reference) | daqp | qrqp | proxqp
+    solver: str = "qpoases"  # osqp | hpipm | qpoases | ipopt (reference) | daqp | proxqp (all tested; not qrqp)
     solver_options: Dict[str, Any] = field(default_factory=dict)  # merged into the casadi conic options
     warm_start: bool = True  # start from the previous solution (and multipliers) shifted by one step
     integrator: str = "rk4"  # rk4 | euler discretisation of Eq. (1) at t_s

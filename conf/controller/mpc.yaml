@@ -12,7 +12,7 @@ r_steer: 1.0                 # R_d on delta_k
 r_rate: 1.0                  # R_d on delta_k - delta_{k-1} (delta_{-1}: the previous command)
 steer_limit_rad: 1.0         # |delta| <= 1 rad
 steer_rate_limit_rad_s: 0.5  # |delta_k - delta_{k-1}| <= 0.5 rad/s * t_s
-solver: qpoases              # osqp | hpipm | qpoases | ipopt (reference), also daqp | qrqp | proxqp
+solver: qpoases              # osqp | hpipm | qpoases | ipopt (reference), also daqp | proxqp (qrqp: not offered)
 solver_options: {}           # merged into the casadi conic options: +controller.solver_options.osqp.eps_abs=1e-5
 warm_start: true             # x0 / multipliers from the previous solution shifted by one step
 integrator: rk4              # rk4 | euler discretisation of Eq. (1) at t_s
