@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 TRACKS ?= $(abspath ../shared/tracks)
 export GLC_TRACKS_DIR ?= $(TRACKS)
 
-.PHONY: setup demo test test-all bench paper clean
+.PHONY: setup demo test test-portability test-all bench paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,12 @@ demo: setup
 # The test command (CI runs this): the whole suite but the `slow` tests.
 test: setup
 	$(BIN)/python -m pytest -m "not slow" -q
+
+# The numerics-sensitive tests (cross-path comparisons, tests/numerics.py) again under other CPU
+# kernel paths: ATEN_CPU_CAPABILITY=default / avx2, MKL_ENABLE_INSTRUCTIONS=SSE4_2 MKL_CBWR=COMPATIBLE,
+# 2 torch threads per test (CI runs this after `make test`; tests/portability.py).
+test-portability: setup
+	$(BIN)/python tests/portability.py
 
 test-all: setup
 	$(BIN)/python -m pytest -q

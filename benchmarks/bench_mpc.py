@@ -28,7 +28,7 @@ from envs.builders import make_perturbed_params  # noqa: E402
 from envs.plants import make_plant  # noqa: E402
 from envs.track_env import TERMINATION_REASONS, TrackEnv  # noqa: E402
 from glc_torchrl.controllers import compose, make_pid  # noqa: E402
-from glc_torchrl.controllers.mpc import SOLVER_NAMES, available_solvers, make_mpc  # noqa: E402
+from glc_torchrl.controllers.mpc import SOLVER_NAMES, available_solvers, check_solver, make_mpc  # noqa: E402
 from glc_torchrl.reference import build_reference  # noqa: E402
 from glc_torchrl.tracks import load_track  # noqa: E402
 from glc_torchrl.vehicles import get_vehicle  # noqa: E402
@@ -51,6 +51,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     avail = available_solvers()
     solvers = args.solvers or avail
+    for name in solvers:  # an unknown or withdrawn name (e.g. qrqp) is an error, not a table row
+        if name not in SOLVER_NAMES:
+            try:
+                check_solver(name)
+            except ValueError as err:
+                ap.error(str(err))
     track = load_track(args.track)
     ref = build_reference(track)
     print(f"track {args.track} ({track.length_m:.0f} m), plant {args.plant}, perturb {args.perturb}, "

@@ -25,11 +25,15 @@ def _private_cache(tmp_path_factory):
         os.environ["GLC_CACHE_DIR"] = old
 
 
+#: torch intra-op threads per test: 1 (small tensors on 2 shared cores: more threads only add
+#: contention, ARCHITECTURE.md); GLC_TEST_THREADS=n runs the tests on n threads (make test-portability)
+TEST_THREADS = int(os.environ.get("GLC_TEST_THREADS", "1"))
+
+
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors on 2 shared cores: intra-op threads only add contention (ARCHITECTURE.md)."""
+def _test_threads():
     n = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(TEST_THREADS)
     yield
     torch.set_num_threads(n)
 

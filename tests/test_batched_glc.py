@@ -29,6 +29,13 @@ from glc_torchrl.models.graphs import GLC_SPEC, GVM_SPEC, make_glc_spec
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.reference import build_reference
 from glc_torchrl.vehicles import get_vehicle
+from numerics import (
+    ROUNDING_REGIME_UPDATES,
+    assert_close_across_paths,
+    assert_outcomes_close,
+    assert_weights_close_across_paths,
+    differs_across_paths,
+)
 from test_gvm import StanleySine
 
 #: the three conditions of the E = 3 batch: a steering offset of 0, +0.04 and -0.04 rad
@@ -36,6 +43,16 @@ OFFSETS = (0.0, 0.04, -0.04)
 STEPS = 30
 #: learner settings per variant (everything GLC_VARIANTS sets besides the network constructors)
 LEARNER_KEYS = ("error", "desired", "lookahead_steps", "rate_weight", "horizon_steps")
+F32 = torch.float32  # the networks compute in float32 (their outputs / the losses may be float64)
+
+# Lengths of the computations, for the cross-path rule of tests/numerics.py (`steps`):
+#: one forward of a GVM or GLC network: 2 G2O layers + 3 MLP layers
+FORWARD_STAGES = 5
+#: a loss: the GLC, the GVM and the head after them
+LOSS_STAGES = 2 * FORWARD_STAGES + 1
+#: a gradient (and Adam's moments of it): the loss forward and backward (twice the forward)
+GRAD_STAGES = 3 * LOSS_STAGES
+# Weights after k updates: steps = k (the gradient's own rounding reaches a weight only x lr).
 
 
 def _env(track, rows, plant="kinematic", **kw):
@@ -79,6 +96,17 @@ def _flat(module):
     return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
 
 
+def _lr(learner, net):
+    return float(getattr(learner, f"opt_{net}").param_groups[0]["lr"])
+
+
+def _assert_learner_close(w, w_ref, m_ref, *, updates, lr, msg):
+    """Weights after `updates` updates on two paths: tests/numerics.py's rule where the gradient is
+    real, Adam's step bound where it is rounding noise (assert_weights_close_across_paths)."""
+    assert_weights_close_across_paths(w, w_ref, exp_avg=m_ref, updates=updates, grad_steps=GRAD_STAGES, lr=lr,
+                                      dtype=F32, msg=msg)
+
+
 def _adam(opt, module):
     st = [opt.state.get(p) for p in module.parameters()]
     return (torch.cat([s["exp_avg"].reshape(-1) for s in st]), torch.cat([s["exp_avg_sq"].reshape(-1) for s in st]),
@@ -106,10 +134,11 @@ def test_fused_g2o_equals_per_edge_type_reference(spec):
     lb = sum((v * (i + 1)).sum() for i, v in enumerate(b.values()))
     ga = torch.autograd.grad(la, [*x.values(), *m.parameters()])
     gb = torch.autograd.grad(lb, [*x.values(), *m.parameters()])
-    for t in a:
-        torch.testing.assert_close(a[t], b[t], atol=1e-12, rtol=0)
-    for u, w in zip(ga, gb):
-        torch.testing.assert_close(u, w, atol=1e-10, rtol=0)
+    for t in a:  # 2 G2O layers forward; the gradients: forward and backward (3 x 2 stages)
+        assert_close_across_paths(a[t], b[t], steps=2, msg=f"phi[{t}]")
+    g_scale = max(float(g.abs().max()) for g in gb)  # the backward pass's size (cancelling gradients)
+    for i, (u, w) in enumerate(zip(ga, gb)):
+        assert_close_across_paths(u, w, steps=6, scale=g_scale, msg=f"grad {i}")
 
 
 @pytest.mark.parametrize("variant", list(GLC_VARIANTS))
@@ -117,11 +146,11 @@ def test_fast_update_equals_loss_modules(stadium_track, variant):
     """OnlineGLCLearner.update on the engine = the GVMLoss/GLCLoss path: losses, statistics,
     gradients (Adam's first moment after one step is 0.1 x the gradient), Adam state.
 
-    Weights are compared to a few learning rates only: where a gradient cancels (the destination
-    attention terms ``att_dst``/``lin_dst`` drop out of a softmax whose logits share a LeakyReLU
-    slope) it is float rounding, which depends on the order autograd sums the contributions (the
-    two paths build different graphs), and Adam's normalisation turns that into steps of up to
-    ``lr``. (The E = 3 test below compares the same code path and is exact.)"""
+    Weights: under the rounding rule where the gradient is real; where a gradient cancels (the
+    destination attention terms ``att_dst``/``lin_dst`` drop out of a softmax whose logits share a
+    LeakyReLU slope) it is float rounding, which depends on the order autograd sums the
+    contributions (the two paths build different graphs), and Adam's normalisation turns that into
+    steps of up to ``lr``: those elements to Adam's step bound (assert_weights_close_across_paths)."""
     env = _env(stadium_track, [0, 0])
     ro = env.rollout(5, compose(StanleySine(), make_pid()), break_when_any_done=False)  # [2, 5]
     _, kw = _learner_kw(variant)
@@ -135,18 +164,19 @@ def test_fast_update_equals_loss_modules(stadium_track, variant):
     for it in range(3):
         a, b = fast.update(ro), slow.update(ro)
         assert "_fast_state" in fast.__dict__ and "_fast_state" not in slow.__dict__
+        # short (3 updates = ROUNDING_REGIME_UPDATES): losses and statistics under the rounding rule
         for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m", "prior_position_rmse_m", "glc_position_error_m"):
-            assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-9), (it, k)
+            assert_close_across_paths(a[k], b[k], steps=LOSS_STAGES + it, dtype=F32, msg=f"{it} {k}")
         assert a["gvm_updated"] == b["gvm_updated"]
         for net in ("gvm", "glc"):
             fm, fv, fs = _adam(getattr(fast, f"opt_{net}"), getattr(fast, net))
             sm, sv, ss = _adam(getattr(slow, f"opt_{net}"), getattr(slow, net))
             assert fs == ss == {float(it + 1)}
             if it == 0:  # m = 0.1 g, v = 0.001 g^2: the gradients agree
-                torch.testing.assert_close(fm, sm, atol=1e-6 * float(sm.abs().max()), rtol=1e-5)
-                torch.testing.assert_close(fv, sv, atol=1e-9 * float(sv.abs().max()), rtol=1e-4)
-            torch.testing.assert_close(_flat(getattr(fast, net)), _flat(getattr(slow, net)),
-                                       atol=2 * lr * (it + 1), rtol=0)
+                assert_close_across_paths(fm, sm, steps=GRAD_STAGES, msg=f"{net} exp_avg")
+                assert_close_across_paths(fv, sv, steps=2 * GRAD_STAGES, msg=f"{net} exp_avg_sq")  # g^2
+            _assert_learner_close(_flat(getattr(fast, net)), _flat(getattr(slow, net)), sm, updates=it + 1, lr=lr,
+                                  msg=f"{it} {net} weights")
     # torch's optimiser keeps working on the aliased weights and state (pre-training after online steps)
     w0 = _flat(fast.glc)
     steps0 = _adam(fast.opt_glc, fast.glc)[2]
@@ -160,66 +190,99 @@ def test_fast_update_equals_loss_modules(stadium_track, variant):
 # E = 3 learners = 3 separate runs
 
 
-def _separate_run(learner, track, row, steps=STEPS):
+def _single_state(learner):
+    """Weights and Adam moments of a single learner: {net: (weights, exp_avg, exp_avg_sq)}."""
+    return {net: (_flat(getattr(learner, net)).clone(), *(t.clone() for t in _adam(getattr(learner, f"opt_{net}"),
+                                                                                       getattr(learner, net))[:2]))
+            for net in ("gvm", "glc")}
+
+
+def _batched_state(b, e):
+    gvm, glc = b.learner_modules(e)
+    return {net: (_flat(mod).clone(), b.adam_state(net)[0][e].clone(), b.adam_state(net)[1][e].clone())
+            for net, mod in (("gvm", gvm), ("glc", glc))}
+
+
+def _separate_run(learner, track, row, steps=STEPS, snapshot_at=ROUNDING_REGIME_UPDATES):
+    """(steer, losses, learner, state after `snapshot_at` updates) of one learner driving row `row`."""
     learner = copy.deepcopy(learner)
     v = learner.glc_loss
     env = _env(track, [row])
     policy = compose(make_glc_policy(learner.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps),
                      make_pid())
     td = env.reset()
-    steer, losses = [], []
-    for _ in range(steps):
+    steer, losses, snap = [], [], None
+    for k in range(steps):
         td = env.step(policy(td))
         steer.append(float(td["steer_cmd_rad"][0]))
         info = learner.update(td)
         losses.append((info["loss_gvm"], info["loss_glc"]))
+        if k + 1 == snapshot_at:
+            snap = _single_state(learner)
         td = step_mdp(td)
-    return np.array(steer), np.array(losses), learner
+    return np.array(steer), np.array(losses), learner, snap
 
 
-def _batched_run(learner, track, steps=STEPS, record=False):
+def _batched_run(learner, track, steps=STEPS, record=False, snapshot_at=ROUNDING_REGIME_UPDATES):
     b = BatchedOnlineGLCLearner.from_learner(learner, 3)
     b.record_policy_graph = record  # the update reuses the policy's GLC forward (as in runs)
     env = _env(track, [0, 1, 2])
     policy = compose(make_batched_glc_policy(b), make_pid())
     td = env.reset()
-    steer, losses = [], []
-    for _ in range(steps):
+    steer, losses, snap = [], [], None
+    for k in range(steps):
         td = env.step(policy(td))
         steer.append(td["steer_cmd_rad"].numpy().copy())
         out = b.update(td)
         assert out["reused_policy_forward"] == record
         losses.append(np.stack([out["loss_gvm"].numpy(), out["loss_glc"].numpy()], -1))
+        if k + 1 == snapshot_at:
+            snap = [_batched_state(b, e) for e in range(3)]
         td = step_mdp(td)
-    return np.array(steer), np.array(losses), b
+    return np.array(steer), np.array(losses), b, snap
 
 
 @pytest.mark.parametrize("variant", ["paper", "improved"])
 def test_batched_learners_equal_separate_runs(stadium_track, pretrained, variant):
+    """Each row of an E = 3 batched learner drives and learns as a single learner on its condition.
+
+    Two regimes (tests/numerics.py): short -- the weights and Adam state after
+    ROUNDING_REGIME_UPDATES (3) updates under the rounding rule (weights with a real gradient differ
+    by <= 6e-8 there; after 30 updates by 2e-4: Adam amplifies the ulp, on this CPU or another);
+    outcomes -- the 30-step drive (steering, losses), whose amplified rounding stays below 1e-5
+    relative, against OUTCOME_RTOL (1e-3), while the three conditions' steering differs by > 1e-3
+    rad: a row mixed up with another, or one that does not learn, is still caught."""
     base = pretrained[0][variant]
-    steer, losses, b = _batched_run(base, stadium_track, record=True)
-    steer0, losses0, b0 = _batched_run(base, stadium_track, record=False)
-    np.testing.assert_array_equal(steer, steer0)  # reusing the policy's forward changes nothing
+    steer, losses, b, snap = _batched_run(base, stadium_track, record=True)
+    steer0, losses0, b0, _ = _batched_run(base, stadium_track, record=False)
+    # the same computation repeated (the policy's forward reused instead of recomputed): exact
+    np.testing.assert_array_equal(steer, steer0)
     np.testing.assert_array_equal(losses, losses0)
     assert torch.equal(b.glc_params, b0.glc_params) and torch.equal(b.gvm_params, b0.gvm_params)
     assert np.ptp(steer[-1]) > 1e-3  # the three conditions drive differently
+    k = ROUNDING_REGIME_UPDATES
     for e in range(3):
-        s1, l1, single = _separate_run(base, stadium_track, e)
-        np.testing.assert_allclose(steer[:, e], s1, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(losses[:, e], l1, atol=1e-6, rtol=1e-5)
-        gvm, glc = b.learner_modules(e)
-        torch.testing.assert_close(_flat(gvm), _flat(single.gvm), atol=1e-5, rtol=0)
-        torch.testing.assert_close(_flat(glc), _flat(single.glc), atol=1e-5, rtol=0)
-        assert not torch.equal(_flat(glc), _flat(base.glc))  # it learned
+        s1, l1, single, snap1 = _separate_run(base, stadium_track, e)
+        # outcome: 30 steps of steering and losses
+        assert_outcomes_close(steer[:, e], s1, msg=f"row {e} steer")
+        assert_outcomes_close(losses[:, e], l1, msg=f"row {e} losses")
+        # rounding regime: weights and Adam moments after k updates (and it learned beyond the rule)
         for net in ("gvm", "glc"):
-            m, v, steps = _adam(getattr(single, f"opt_{net}"), getattr(single, net))
-            bm, bv, bsteps = b.adam_state(net)
-            assert steps == {float(bsteps[e])}
-            torch.testing.assert_close(bm[e], m, atol=1e-7, rtol=0)
-            torch.testing.assert_close(bv[e], v, atol=1e-9, rtol=0)
-        # the round trip to a single learner keeps weights and Adam state
+            (w, m, v), (w1, m1, v1) = snap[e][net], snap1[net]
+            _assert_learner_close(w, w1, m1, updates=k, lr=_lr(base, net), msg=f"row {e} {net} weights")
+            assert_close_across_paths(m, m1, steps=GRAD_STAGES + k, dtype=F32, msg=f"row {e} {net} exp_avg")
+            assert_close_across_paths(v, v1, steps=2 * GRAD_STAGES + k, dtype=F32, msg=f"row {e} {net} exp_avg_sq")
+        assert differs_across_paths(snap1["glc"][0], _flat(base.glc), steps=k, dtype=F32)  # it learned
+        gvm, glc = b.learner_modules(e)
+        for net in ("gvm", "glc"):
+            steps = _adam(getattr(single, f"opt_{net}"), getattr(single, net))[2]
+            assert steps == {float(b.adam_state(net)[2][e])}
+        # the round trip to a single learner copies weights and Adam state: exact
         back = b.to_learner(e)
-        torch.testing.assert_close(_flat(back.glc), _flat(single.glc), atol=1e-5, rtol=0)
+        assert torch.equal(_flat(back.glc), _flat(glc)) and torch.equal(_flat(back.gvm), _flat(gvm))
+        bm, bv, _ = b.adam_state("glc")
+        m, v, _ = _adam(back.opt_glc, back.glc)
+        assert torch.equal(m, bm[e]) and torch.equal(v, bv[e])
         assert _adam(back.opt_gvm, back.gvm)[2] == _adam(single.opt_gvm, single.gvm)[2]
 
 
@@ -246,9 +309,11 @@ def test_epsilon_gate_is_per_learner(stadium_track, pretrained):
         single.gvm_epsilon = eps
         info = single.update(ro[e:e + 1, 1])
         assert info["gvm_updated"] == bool(out["gvm_updated"][e])
-        gvm, glc = b.learner_modules(e)
-        torch.testing.assert_close(_flat(gvm), _flat(single.gvm), atol=1e-6, rtol=0)
-        torch.testing.assert_close(_flat(glc), _flat(single.glc), atol=1e-6, rtol=0)
+        gvm, glc = b.learner_modules(e)  # one update: the rounding rule (short)
+        for net, mod in (("gvm", gvm), ("glc", glc)):
+            _assert_learner_close(_flat(mod), _flat(getattr(single, net)),
+                                  _adam(getattr(single, f"opt_{net}"), getattr(single, net))[0], updates=1,
+                                  lr=_lr(single, net), msg=f"row {e} {net}")
 
 
 @pytest.mark.parametrize("where", ["pose", "next_speed", "mask"])
@@ -280,14 +345,17 @@ def test_nan_or_masked_row_leaves_only_that_learner_unchanged(stadium_track, pre
     for e in (0, 2):  # the other learners step as if alone
         single = copy.deepcopy(base)
         single.update(ro[e:e + 1])
-        gvm, glc = b.learner_modules(e)
-        torch.testing.assert_close(_flat(gvm), _flat(single.gvm), atol=1e-6, rtol=0)
-        torch.testing.assert_close(_flat(glc), _flat(single.glc), atol=1e-6, rtol=0)
+        gvm, glc = b.learner_modules(e)  # one update: the rounding rule (short)
+        for net, mod in (("gvm", gvm), ("glc", glc)):
+            _assert_learner_close(_flat(mod), _flat(getattr(single, net)),
+                                  _adam(getattr(single, f"opt_{net}"), getattr(single, net))[0], updates=1,
+                                  lr=_lr(single, net), msg=f"row {e} {net}")
     # the single learner skips such a row the same way (the LossModules' semantics)
     single = copy.deepcopy(base)
     info = single.update(ro[1:2])
     assert info["gvm_updated"] == bool(out["gvm_updated"][1])
-    torch.testing.assert_close(_flat(single.glc), b.glc_params[1], atol=1e-6, rtol=0)
+    _assert_learner_close(b.glc_params[1], _flat(single.glc), _adam(single.opt_glc, single.glc)[0], updates=1,
+                          lr=_lr(single, "glc"), msg="row 1 glc")
 
 
 def test_batched_policy_keys_rows_and_run_stats(stadium_track, pretrained):
@@ -304,10 +372,14 @@ def test_batched_policy_keys_rows_and_run_stats(stadium_track, pretrained):
     steer = pol(td.clone())["steer_cmd_rad"]
     assert steer.dtype == torch.float64 and steer.shape == (3,)
     single = ref(td[:1].clone())["steer_cmd_rad"]
-    assert steer[0] == single[0] and steer[2] == single[0] and steer[1] != single[0]
+    # a batch of 3 against a batch of 1 (one GLC forward each): the rounding rule, not ==
+    assert_close_across_paths(steer[0], single[0], steps=FORWARD_STAGES, dtype=F32, msg="row 0")
+    assert_close_across_paths(steer[2], single[0], steps=FORWARD_STAGES, dtype=F32, msg="row 2")
+    assert differs_across_paths(steer[1], single[0], steps=FORWARD_STAGES, dtype=F32)  # its own weights
     _, glc1 = b.learner_modules(1)
     ref1 = make_glc_policy(glc1, 0.1, desired=base.glc_loss.desired, lookahead_steps=base.glc_loss.lookahead_steps)
-    assert ref1(td[:1].clone())["steer_cmd_rad"][0] == steer[1]
+    assert_close_across_paths(ref1(td[:1].clone())["steer_cmd_rad"][0], steer[1], steps=FORWARD_STAGES, dtype=F32,
+                              msg="row 1")
     # the run-loop wrapper: rows stop learning after their done; stats per row and overall
     wrapper = BatchedOnlineLearningPolicy(pol, b, settings={"variant": "improved"})
     full = compose(wrapper, make_pid())
@@ -369,22 +441,24 @@ def test_run_with_three_envs_equals_three_single_runs(tmp_path):
     assert one["steps"] == 120 and one["terminated_reason"] == "max_steps"  # it drives
     assert len(three["batch"]) == 3
     assert three["glc"]["learners"] == 3
+    # 120 steps of online learning: outcomes (tests/numerics.py), not the rounding rule -- a batch
+    # of 3 rounds otherwise than a batch of 1 and Adam amplifies it (MLE 0.03539066 against
+    # 0.03539083 on one CPU: 5e-6 relative); OUTCOME_RTOL (1e-3) holds that with a wide margin
     for e, row in enumerate(three["batch"]):
         assert row["steps"] == one["steps"] and row["terminated_reason"] == one["terminated_reason"]
         for seg in ("overall", "straight", "turn"):
-            for k, val in one["metrics"][seg].items():
-                got = row["metrics"][seg][k]
-                assert (got is None and val is None) or got == pytest.approx(val, rel=1e-6, abs=1e-9), (e, seg, k)
-        assert row["metrics"]["max_steer_rate_rad_s"] == pytest.approx(one["metrics"]["max_steer_rate_rad_s"],
-                                                                       rel=1e-6)
-        assert three["gvm"]["rows"][e]["position_rmse_m"] == pytest.approx(one["gvm"]["position_rmse_m"], rel=1e-6)
+            assert_outcomes_close(row["metrics"][seg], one["metrics"][seg], msg=f"row {e} {seg}")
+        assert_outcomes_close(row["metrics"]["max_steer_rate_rad_s"], one["metrics"]["max_steer_rate_rad_s"],
+                              msg=f"row {e} max_steer_rate_rad_s")
+        assert_outcomes_close(three["gvm"]["rows"][e]["position_rmse_m"], one["gvm"]["position_rmse_m"],
+                              msg=f"row {e} gvm position_rmse_m")
         assert three["gvm"]["rows"][e]["updates"] == one["gvm"]["updates"]
-    assert three["metrics"]["overall"] == pytest.approx(one["metrics"]["overall"])
+    assert_outcomes_close(three["metrics"]["overall"], one["metrics"]["overall"], msg="overall")
 
 
 def test_many_learners_use_the_one_pass_kernels_and_agree(stadium_track, pretrained):
     """Above 8 learners the MLP is one baddbmm per layer and Adam torch's fused kernel: the same
-    maths, float rounding (weights to a few learning rates, see test_fast_update_equals_loss_modules)."""
+    maths, float rounding (tests/numerics.py; weights as in test_fast_update_equals_loss_modules)."""
     base = pretrained[0]["improved"]
     params = make_perturbed_params(get_vehicle("tesla_model3"), "none", 10)
     params.set_("steer_offset_rad", torch.linspace(-0.04, 0.04, 10, dtype=torch.float64))
@@ -395,15 +469,20 @@ def test_many_learners_use_the_one_pass_kernels_and_agree(stadium_track, pretrai
     singles = [copy.deepcopy(base) for _ in range(10)]
     for k in range(3):
         out = b.update(ro[:, k])
-        for e in (0, 4, 9):
+        for e in (0, 4, 9):  # 3 updates: the rounding rule for the losses
             info = singles[e].update(ro[e:e + 1, k])
-            assert float(out["loss_glc"][e]) == pytest.approx(info["loss_glc"], rel=1e-4, abs=1e-8)
-            assert float(out["loss_gvm"][e]) == pytest.approx(info["loss_gvm"], rel=1e-4, abs=1e-8)
+            assert_close_across_paths(float(out["loss_glc"][e]), info["loss_glc"], steps=LOSS_STAGES + k, dtype=F32,
+                                      msg=f"{k} row {e} loss_glc")
+            assert_close_across_paths(float(out["loss_gvm"][e]), info["loss_gvm"], steps=LOSS_STAGES + k, dtype=F32,
+                                      msg=f"{k} row {e} loss_gvm")
     assert b.adam_state("glc")[2] == [int(base.opt_glc.state[next(iter(base.glc.parameters()))]["step"]) + 3] * 10
-    for e in (0, 4, 9):
+    for e in (0, 4, 9):  # 3 updates: short (the rule; cancelled gradients to Adam's step bound)
         gvm, glc = b.learner_modules(e)
-        torch.testing.assert_close(_flat(gvm), _flat(singles[e].gvm), atol=2e-3, rtol=0)  # 2 lr_gvm
-        torch.testing.assert_close(_flat(glc), _flat(singles[e].glc), atol=2e-4, rtol=0)  # 2 lr_glc
+        for net, mod in (("gvm", gvm), ("glc", glc)):
+            single = singles[e]
+            _assert_learner_close(_flat(mod), _flat(getattr(single, net)),
+                                  _adam(getattr(single, f"opt_{net}"), getattr(single, net))[0], updates=3,
+                                  lr=_lr(single, net), msg=f"row {e} {net}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -430,10 +509,11 @@ def test_hand_written_head_equals_autograd_head(stadium_track, pretrained, varia
         outs.append(b.update(ro))
         states.append([t.clone() for st in (b.gvm_adam, b.glc_adam) for t in (st.m, st.v)] + [b.glc_params])
     for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m", "glc_position_error_m"):
-        torch.testing.assert_close(outs[0][k], outs[1][k], rtol=1e-6, atol=1e-9, equal_nan=True)
+        assert_close_across_paths(outs[0][k], outs[1][k], steps=LOSS_STAGES, dtype=F32, msg=k)
     assert torch.equal(outs[0]["gvm_updated"], outs[1]["gvm_updated"])
-    for a, b in zip(states[0], states[1]):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7 * float(b.abs().max()))
+    for i, (a, b) in enumerate(zip(states[0], states[1])):  # m, v (g^2) of both nets, then the GLC weights
+        steps = (GRAD_STAGES, 2 * GRAD_STAGES, GRAD_STAGES, 2 * GRAD_STAGES, 1)[i]
+        assert_close_across_paths(a, b, steps=steps, dtype=F32, msg=f"state {i}")
 
 
 def _compiled_vs_eager(learner, ro, steps, batched=None):
@@ -467,26 +547,29 @@ def _compiled_vs_eager(learner, ro, steps, batched=None):
 def test_compiled_step_equals_eager_to_float_rounding(stadium_track, pretrained):
     """compile_online_step (OnlineGLCLearner + make_glc_policy) and BatchedOnlineGLCLearner(compile=True)
     compute the eager engine's step: steer, losses, Adam state to float rounding (inductor fuses and
-    reorders float ops), weights to a few learning rates (see test_fast_update_equals_loss_modules).
+    reorders float ops; tests/numerics.py), weights as in test_fast_update_equals_loss_modules.
     Compiling takes tens of seconds (less with inductor's disk cache warm)."""
     base = pretrained[0]["improved"]
     ro = _transition_rows(stadium_track, steps=4)  # [3, 4]
     (s0, l0, eager), (s1, l1, comp) = _compiled_vs_eager(base, ro[:1], 3)
     assert comp._fast_state.compiled is not None and comp._fast_state.compiled.failed is None
     assert set(comp._fast_state.compiled.compile_s) == {"policy", "gvm_step", "glc_step"}
-    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=0)
-    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    # 3 steps: the rounding rule for steering and losses; weights: Adam's step bound
+    assert_close_across_paths(s1, s0, steps=FORWARD_STAGES + 3, dtype=F32, msg="steer")
+    assert_close_across_paths(l1, l0, steps=LOSS_STAGES + 3, dtype=F32, msg="losses")
     assert comp.num_gvm_steps == eager.num_gvm_steps and _adam(comp.opt_glc, comp.glc)[2] == _adam(eager.opt_glc,
                                                                                                  eager.glc)[2]
-    lr = base.opt_glc.param_groups[0]["lr"]
-    torch.testing.assert_close(_flat(comp.glc), _flat(eager.glc), atol=6 * lr, rtol=0)
+    _assert_learner_close(_flat(comp.glc), _flat(eager.glc), _adam(eager.opt_glc, eager.glc)[0], updates=3,
+                          lr=_lr(base, "glc"), msg="glc weights")
     # E = 3 learners, learner 1 sitting out from step 1 on (row_mask): the same graph, its state kept
     (s0, l0, eager), (s1, l1, comp) = _compiled_vs_eager(base, ro, 3, batched=3)
     assert comp.compiled is not None and comp.compiled.failed is None
-    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=0)
-    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    assert_close_across_paths(s1, s0, steps=FORWARD_STAGES + 3, dtype=F32, msg="steer E=3")
+    assert_close_across_paths(l1, l0, steps=LOSS_STAGES + 3, dtype=F32, msg="losses E=3")
     assert comp.glc_adam.steps == eager.glc_adam.steps and comp.gvm_adam.steps == eager.gvm_adam.steps
-    torch.testing.assert_close(comp.glc_params, eager.glc_params, atol=6 * lr, rtol=0)
+    for e in range(3):
+        _assert_learner_close(comp.glc_params[e], eager.glc_params[e], eager.adam_state("glc")[0][e], updates=3,
+                              lr=_lr(base, "glc"), msg=f"E=3 row {e} glc weights")
 
 
 @pytest.mark.slow
@@ -515,10 +598,10 @@ def test_compiled_step_reuses_the_policy_forward_of_its_observation_only(stadium
     (l0, eager), (l1, comp) = runs
     # step 0: the policy ran the module (no fast update yet), step 1: another observation
     assert comp._fast_state.compiled.reuses == 2
-    torch.testing.assert_close(l1, l0, rtol=1e-4, atol=1e-8)
+    assert_close_across_paths(l1, l0, steps=LOSS_STAGES + 4, dtype=F32, msg="losses")
     assert _adam(comp.opt_glc, comp.glc)[2] == _adam(eager.opt_glc, eager.glc)[2]
-    lr = base.opt_glc.param_groups[0]["lr"]
-    torch.testing.assert_close(_flat(comp.glc), _flat(eager.glc), atol=8 * lr, rtol=0)
+    _assert_learner_close(_flat(comp.glc), _flat(eager.glc), _adam(eager.opt_glc, eager.glc)[0], updates=4,
+                          lr=_lr(base, "glc"), msg="glc weights")
 
 
 def test_compile_failure_falls_back_to_the_eager_engine(stadium_track, pretrained, monkeypatch):

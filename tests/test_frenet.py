@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from glc_torchrl.tracks import Track, project, wrap_angle
+from numerics import assert_close_across_paths
 
 F64 = torch.float64
 
@@ -173,5 +174,7 @@ def test_project_near_equals_windowed_projection(stadium_track):
     guess = s_true + (torch.rand(500, generator=g, dtype=torch.float64) - 0.5) * 1.0  # within 0.5 m
     s_a, d_a, h_a = project(stadium_track, xy, guess, window_m=15.0)
     s_b, d_b, h_b = project_near(stadium_track, xy, guess)
-    assert torch.allclose(s_a, s_b, atol=1e-9) and torch.allclose(d_a, d_b, atol=1e-9)
-    assert torch.allclose(h_a, h_b, atol=1e-9)
+    # two code paths to one projection: float64 rounding at the track's coordinate scale (its length),
+    # a few stages (segment search, projection, interpolation; tests/numerics.py)
+    for name, a, b in (("s", s_a, s_b), ("d", d_a, d_b), ("heading", h_a, h_b)):
+        assert_close_across_paths(a, b, steps=4, scale=stadium_track.length_m, msg=name)

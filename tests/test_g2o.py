@@ -10,6 +10,7 @@ from torch import nn
 
 from glc_torchrl.models.g2o import G2O, HeteroGraphSpec, edge_key, ensemble_forward, flatten_nodes, make_ensemble
 from glc_torchrl.models.graphs import GLC_SPEC, GVM_NODE_ORDER, GVM_SPEC, make_glc_spec
+from numerics import assert_close_across_paths
 
 import torch_geometric.nn as pyg_nn  # noqa: E402  (a test dependency: pyproject [test])
 
@@ -126,7 +127,8 @@ def test_matches_pyg_outputs_and_gradients(name):
     w = {t: torch.randn(phi[t].shape, generator=g, dtype=torch.float64) for t in spec.node_types}
     for t in spec.node_types:
         assert phi[t].shape == (B, spec.num_nodes(t), out)
-        torch.testing.assert_close(phi[t].reshape(-1, out), phi_ref[t], atol=1e-10, rtol=0)
+        # L = 2 layers; PyG's kernels and a disjoint union: another path (tests/numerics.py)
+        assert_close_across_paths(phi[t].reshape(-1, out), phi_ref[t], steps=L, msg=f"phi[{t}]")
         assert phi[t].abs().sum() > 0
     inputs = [*x.values(), *e.values()]
     ours_params = [a for a, _ in pairs]
@@ -135,10 +137,13 @@ def test_matches_pyg_outputs_and_gradients(name):
     loss_ref = sum((phi_ref[t] * w[t].reshape(-1, out)).sum() for t in spec.node_types)
     g_ours = torch.autograd.grad(loss, inputs + ours_params, allow_unused=True)
     g_ref = torch.autograd.grad(loss_ref, inputs + ref_params, allow_unused=True)
+    # forward + backward; scale: the backward pass's size (a gradient that cancels is judged against
+    # the terms it cancels from, not against its own rounding noise)
+    g_scale = max(float(g.abs().max()) for g in g_ref if g is not None)
     for i, (ga, gb) in enumerate(zip(g_ours, g_ref)):
         assert (ga is None) == (gb is None), i
         if ga is not None:
-            torch.testing.assert_close(ga, gb, atol=1e-10, rtol=0)
+            assert_close_across_paths(ga, gb, steps=3 * L, scale=g_scale, msg=f"grad {i}")
     # gradients reach every parameter
     assert all(ga is not None for ga in g_ours[len(inputs):])
 
@@ -150,8 +155,8 @@ def test_constant_edge_features_broadcast():
     const = {et: v[0] for et, v in e.items()}  # [n_e, D], same for every graph
     full = {et: v.expand(4, -1, -1) for et, v in const.items()}
     a, b = m(x, const), m(x, full)
-    for t in a:
-        torch.testing.assert_close(a[t], b[t], atol=1e-12, rtol=0)
+    for t in a:  # broadcast against expanded edge features: other kernels, 2 layers
+        assert_close_across_paths(a[t], b[t], steps=2, msg=t)
 
 
 def test_missing_edge_features_raise():
@@ -181,8 +186,8 @@ def test_shapes_flatten_and_extra_batch_dims():
     x2 = {t: v.unsqueeze(0).expand(2, *v.shape) for t, v in x.items()}
     e2 = {t: v.unsqueeze(0).expand(2, *v.shape) for t, v in e.items()}
     phi2 = m(x2, e2)
-    for t in phi:
-        torch.testing.assert_close(phi2[t][1], phi[t])
+    for t in phi:  # a batch of 6 against one of 3: 2 layers
+        assert_close_across_paths(phi2[t][1], phi[t], steps=2, msg=t)
 
 
 def test_float32_matches_float64():
@@ -196,8 +201,8 @@ def test_float32_matches_float64():
     sum(v.sum() for v in phi.values()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in m.parameters())
     phi64 = m64({k: v.double() for k, v in x.items()}, {k: v.double() for k, v in e.items()})
-    for t in phi:
-        torch.testing.assert_close(phi[t].double(), phi64[t], atol=1e-5, rtol=1e-5)
+    for t in phi:  # the float32 computation's rounding, 2 layers
+        assert_close_across_paths(phi[t], phi64[t], steps=2, dtype=torch.float32, msg=t)
 
 
 def test_inputs_not_modified():
@@ -233,9 +238,9 @@ def test_vmap_ensemble_equals_separate_models(spec):
     out = ensemble_forward(base, params, buffers, x, e)
     for i, mdl in enumerate(models):
         ref = mdl(x, e)
-        for t in ref:
+        for t in ref:  # vmap (batched kernels) against one model: 2 layers
             assert out[t].shape == (E, *ref[t].shape)
-            torch.testing.assert_close(out[t][i], ref[t], atol=1e-6, rtol=1e-6)
+            assert_close_across_paths(out[t][i], ref[t], steps=2, msg=f"{i} {t}")
 
     # per-learner inputs (leading [E]) and gradients per learner
     xs, es = random_inputs(spec, E * B, dtype=torch.float32, seed=5)
@@ -247,12 +252,13 @@ def test_vmap_ensemble_equals_separate_models(spec):
     for i, mdl in enumerate(models):
         ref = mdl({k: v[i] for k, v in xs.items()}, {k: v[i] for k, v in es.items()})
         for t in ref:
-            torch.testing.assert_close(out[t][i], ref[t], atol=1e-6, rtol=1e-6)
+            assert_close_across_paths(out[t][i], ref[t], steps=2, msg=f"{i} {t} per-learner")
         li = sum((v ** 2).sum() for v in ref.values())
         gi = torch.autograd.grad(li, list(mdl.parameters()))
         named = dict(zip([n for n, _ in mdl.named_parameters()], gi))
-        for (n, _), g in zip(params.items(), grads):
-            torch.testing.assert_close(g[i], named[n], atol=1e-5, rtol=1e-4)
+        g_scale = max(float(g.abs().max()) for g in gi)  # the backward pass's size (see above)
+        for (n, _), g in zip(params.items(), grads):  # the gradients: forward + backward, 3 x 2 stages
+            assert_close_across_paths(g[i], named[n], steps=6, scale=g_scale, msg=f"{i} grad {n}")
 
 
 def test_library_does_not_import_torch_geometric():

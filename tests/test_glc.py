@@ -21,6 +21,7 @@ from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
 from glc_torchrl.reference import build_reference
 from glc_torchrl.vehicles import get_vehicle
+from numerics import assert_close_across_paths
 from test_gvm import StanleySine
 
 
@@ -267,7 +268,8 @@ def test_gvm_rollout_of_one_step_is_the_one_step_prediction(stadium_track):
     one, _ = gvm(x, ea, X, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1)
     two, _ = gvm(x, ea, X, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1, steps=2)
     again, _ = gvm(x, ea, one, td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"], 0.1)
-    assert torch.allclose(two, again, atol=1e-12)  # an untrained GVM is the prior: rollout = iterate
+    # an untrained GVM is the prior: rollout = iterate (two float64 prior steps, another code path)
+    assert_close_across_paths(two, again, steps=2, msg="2-step rollout")
 
 
 # ---------------------------------------------------------------------------------- checkpoints
@@ -307,17 +309,22 @@ def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
     env = {**__import__("os").environ, "GLC_CACHE_DIR": str(tmp_path / "cache")}
     fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
             "controller.pretrain_dither_steps=60", "controller.pretrain_finetune_dither_steps=30",
-            "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10", f"hydra.run.dir={tmp_path / 'pre'}"]
-    out = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast],
+            "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10"]
+    out = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast,
+                          f"hydra.run.dir={tmp_path / 'pre'}"],
                          capture_output=True, text=True, env=env, cwd=root, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "pretrained" in out.stdout and "toyota_prius" in out.stdout
     ckpts = list((tmp_path / "cache" / "checkpoints").glob("glc_improved_toyota_prius_dynamic_*.pt"))
     assert len(ckpts) == 1
-    again = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast],
+    assert (tmp_path / "pre" / "pretrain.json").is_file()
+    # a run never shares its folder: each call its own
+    again = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast,
+                            f"hydra.run.dir={tmp_path / 'pre2'}"],
                            capture_output=True, text=True, env=env, cwd=root, timeout=240)
     assert again.returncode == 0 and "loaded" in again.stdout
-    bad = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "controller.checkpoint=none", *fast],
+    bad = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "controller.checkpoint=none", *fast,
+                          f"hydra.run.dir={tmp_path / 'pre3'}"],
                          capture_output=True, text=True, env=env, cwd=root, timeout=240)
     assert bad.returncode != 0 and "checkpoint=none" in bad.stderr and "Traceback" not in bad.stderr
 

@@ -26,6 +26,7 @@ from glc_torchrl.models.graphs import (
     make_glc_spec,
     wheel_offsets_body,
 )
+from numerics import assert_close_across_paths
 
 L, TF, TR = 2.875, 1.58, 1.60
 DT = 0.1
@@ -200,11 +201,16 @@ def test_invariant_to_global_translation_rotation(kind):
         else:
             outs.append(glc_inputs_from_td(td, DT))
     (x0, e0), *rest = outs
+    # the same maths on headings up to 3 turns: rounding at the headings' (or the features') scale,
+    # a few stages (relative heading, rotate into the car frame; tests/numerics.py). x, y never enter.
+    turns = max(float(td["pose"][:, 2].abs().max()) for td in (base, moved, scrambled))
     for x1, e1 in rest:
         for k in x0:
-            torch.testing.assert_close(x1[k], x0[k], atol=1e-9, rtol=0)
+            assert_close_across_paths(x1[k], x0[k], steps=4, scale=max(turns, float(x0[k].abs().max())),
+                                      msg=f"x[{k}]")
         for k in e0:
-            torch.testing.assert_close(e1[k], e0[k], atol=1e-12, rtol=0)
+            assert_close_across_paths(e1[k], e0[k], steps=4, scale=max(turns, float(e0[k].abs().max())),
+                                      msg=f"edge_attr[{k}]")
 
 
 @pytest.mark.parametrize("kind", ["gvm", "glc"])

@@ -14,6 +14,7 @@ from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GVMLoss, state_from_td
 from glc_torchrl.reference import build_reference
 from glc_torchrl.vehicles import get_vehicle
+from numerics import assert_close_across_paths, differs_across_paths
 
 
 class StanleySine(TensorDictModuleBase):
@@ -84,8 +85,9 @@ def test_gvm_loss_batch_shapes_and_ignores_steer_offset(stadium_track):
     torch.manual_seed(0)
     loss = GVMLoss(GraphVehicleModel(), 0.1)
     a = loss(ro)
-    b = loss(ro.reshape(-1))
-    assert torch.allclose(a["loss_gvm"], b["loss_gvm"]) and int(a["num_valid"]) == 20
+    b = loss(ro.reshape(-1))  # [20] against [2, 10]: other shapes, the rounding rule (tests/numerics.py)
+    assert_close_across_paths(a["loss_gvm"], b["loss_gvm"], steps=6, dtype=torch.float32, msg="loss_gvm")
+    assert int(a["num_valid"]) == 20
     shifted = ro.clone()
     shifted["params", "steer_offset_rad"] = shifted["params", "steer_offset_rad"] + 0.3
     assert torch.equal(loss(shifted)["loss_gvm"], a["loss_gvm"])  # the GVM never reads the offset
@@ -160,7 +162,8 @@ def test_body_frame_correction_does_not_depend_on_the_map_heading(stadium_track)
             gvm.mlp[-1].bias.copy_(torch.tensor([0.2, -0.3, 0.1, 0.0, 0.05, 0.4, 0.01, 0.0]))
         out, _ = gvm(x, ea, X, steer, thr, td["brake"], td["params"], 0.1)
         out_r, _ = gvm(x, ea, Xr, steer, thr, td["brake"], td["params"], 0.1)  # same graph: relative features
-        same = torch.allclose(out_r[:, :2], out[:, :2] @ R.T, atol=1e-9)
+        # rotated inputs: float64 rotations of positions of this size (one rotation each side, 2 stages)
+        same = not differs_across_paths(out_r[:, :2], out[:, :2] @ R.T, steps=2, dtype=torch.float64)
         assert same == invariant, frame
     with pytest.raises(ValueError, match="frame"):
         GraphVehicleModel(frame="map")

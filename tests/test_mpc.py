@@ -23,6 +23,7 @@ from glc_torchrl.tracks import Track, wrap_angle
 from glc_torchrl.vehicles import get_vehicle
 
 from conftest import stadium_arrays
+from numerics import assert_close_across_paths
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE_STEP = 0.5 * 0.1  # steer_rate_limit_rad_s * t_s
@@ -246,6 +247,10 @@ def test_each_available_solver_builds_and_agrees(name):
 def test_unknown_or_unavailable_solver_is_a_clear_error(monkeypatch):
     with pytest.raises(ValueError, match="unknown solver 'gurobi_x'.*valid solvers"):
         check_solver("gurobi_x")
+    # qrqp is a casadi plugin but not offered (it fails on this QP): a clear error, not a fallback
+    assert "qrqp" not in mpc_mod.SOLVER_NAMES and "qrqp" not in available_solvers()
+    with pytest.raises(ValueError, match="solver 'qrqp' is not offered: .*Failed to calculate search direction"):
+        make_mpc(solver="qrqp")
     with pytest.raises(ValueError, match="unknown solver"):
         make_mpc(solver="nope")
     monkeypatch.setattr(mpc_mod, "solver_available", lambda name: False)
@@ -278,7 +283,8 @@ def test_rollout_jacobian_is_the_jacobian_of_eq1():
     Us = ca.SX.sym("U", p)
     Ys = fn(z0, Us, V, 2.9)[0]
     J_ref = ca.Function("j", [Us], [ca.jacobian(Ys, Us)])(U)
-    assert np.allclose(np.asarray(J), np.asarray(J_ref), atol=1e-12)
+    # the recursion against casadi's AD of the unrolled graph: p = 8 RK4 steps, 4 stages each
+    assert_close_across_paths(np.asarray(J), np.asarray(J_ref), steps=4 * p, msg="J")
     # and the prediction is Eq. (1) integrated: compare one RK4 step with the torch model
     from glc_torchrl.models.bicycle import kinematic_bicycle_derivative, rk4_step
 
@@ -287,7 +293,7 @@ def test_rollout_jacobian_is_the_jacobian_of_eq1():
     f = lambda st, d: kinematic_bicycle_derivative(st, d, torch.tensor(0.0), params) * torch.tensor(  # noqa: E731
         [1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
     s1 = rk4_step(f, s, torch.tensor(U[0], dtype=torch.float64), dt=0.1)
-    assert np.allclose(np.asarray(Y).ravel()[:2], s1[:2].numpy(), atol=1e-12)
+    assert_close_across_paths(np.asarray(Y).ravel()[:2], s1[:2].numpy(), steps=4, msg="one RK4 step")  # casadi vs torch
 
 
 # ---------------------------------------------------------------------------------------------- config / run

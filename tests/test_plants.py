@@ -9,6 +9,7 @@ import torch
 
 from envs.plants import PLANTS, make_plant
 from envs.plants import _common
+from numerics import assert_close_across_paths
 from glc_torchrl.models.bicycle import (
     MATH_OPS,
     euler_step,
@@ -28,6 +29,8 @@ from glc_torchrl.vehicles import (
 
 F64 = torch.float64
 DT = 0.1
+#: sequential stages of one plant step for tests/numerics.py: up to 4 substeps x 4 RK4 stages
+STEP_STAGES = 16
 G = 9.81
 TORCH_PLANTS = ("kinematic", "dynamic")
 ALL_PLANTS = ("kinematic", "dynamic", "commonroad_mb")
@@ -319,10 +322,11 @@ def test_batch_rows_independent_and_paths_agree(name):
     full = plant.step(state, action, params, DT)
     for i in range(b):
         one = plant.step(state[i:i + 1], action[i:i + 1], params[i:i + 1], DT)  # python-float path
-        torch.testing.assert_close(one[0], full[i], rtol=1e-10, atol=1e-10)
-    # a different batch composition does not change a row
+        assert_close_across_paths(one[0], full[i], steps=STEP_STAGES, msg=f"row {i}")
+    # a different batch composition does not change a row (beyond the rounding rule, tests/numerics.py)
     perm = torch.randperm(b, generator=gen)
-    torch.testing.assert_close(plant.step(state[perm], action[perm], params[perm], DT), full[perm], rtol=1e-10, atol=1e-10)
+    assert_close_across_paths(plant.step(state[perm], action[perm], params[perm], DT), full[perm], steps=STEP_STAGES,
+                              msg="permuted batch")
 
 
 @pytest.mark.parametrize("name", ALL_PLANTS)
@@ -356,6 +360,6 @@ def test_compiled_step_matches_eager(name):
     state = _start(eager, params, torch.linspace(0, 30, b, dtype=F64))
     action = torch.stack([torch.linspace(-1, 1, b, dtype=F64), torch.full((b,), 0.4, dtype=F64),
                           torch.zeros(b, dtype=F64)], -1)
-    with torch.inference_mode():
-        torch.testing.assert_close(compiled.step(state, action, params, DT), eager.step(state, action, params, DT),
-                                   rtol=1e-9, atol=1e-9)
+    with torch.inference_mode():  # inductor reorders float ops: the rounding rule (tests/numerics.py)
+        assert_close_across_paths(compiled.step(state, action, params, DT), eager.step(state, action, params, DT),
+                                  steps=STEP_STAGES, msg="compiled")

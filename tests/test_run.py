@@ -171,9 +171,15 @@ def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
 @pytest.mark.parametrize("controller", ["stanley", "glc"])
 def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controller):
     """run.row_perturbs=[none,D1,D2]: three cells in one process, each equal to its own run; the
-    report reads the rows as cells."""
+    report reads the rows as cells.
+
+    A row of a batch of 3 is not the same computation as a job of batch 1 (tests/numerics.py):
+    Stanley (no learning, 60 steps) to the rounding rule, one stage a step; the GLC (60 steps of
+    online learning: Adam amplifies the rounding, rmse 2.1134811 against 2.1134748 on one CPU, 3e-6
+    relative) as outcomes, to OUTCOME_RTOL (1e-3)."""
     from glc_torchrl.report import collect_records
     from launch.run import run
+    from numerics import assert_close_across_paths, assert_outcomes_close
 
     fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3",
             "controller.pretrain_glc_steps=5", "controller.pretrain_dither_steps=60",
@@ -187,10 +193,14 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
         cell = json.loads((tmp_path / "batched" / "rows" / f"{i}_{p}" / "results.json").read_text())
         single = run(_cfg([*base, f"perturb={p}", "logger=results_only"]), tmp_path / p)
         assert cell["perturb"] == p and cell["steps"] == single["steps"]
-        assert cell["metrics"]["overall"] == single["metrics"]["overall"], p
-        assert cell["metrics"]["max_steer_rate_rad_s"] == single["metrics"]["max_steer_rate_rad_s"]
+        got = {k: cell["metrics"][k] for k in ("overall", "max_steer_rate_rad_s")}
+        want = {k: single["metrics"][k] for k in ("overall", "max_steer_rate_rad_s")}
         if controller == "glc":
-            assert cell["gvm"]["position_rmse_m"] == pytest.approx(single["gvm"]["position_rmse_m"], rel=1e-9)
+            got["gvm_position_rmse_m"] = cell["gvm"]["position_rmse_m"]
+            want["gvm_position_rmse_m"] = single["gvm"]["position_rmse_m"]
+            assert_outcomes_close(got, want, msg=p)
+        else:
+            assert_close_across_paths(got, want, steps=single["steps"], msg=p)
     recs = [r for r in collect_records(tmp_path / "batched")]
     assert sorted(r["perturb"] for r in recs if r["status"] != "failed") == ["D1", "D2", "none"]
     assert all(r["status"] != "failed" for r in recs)

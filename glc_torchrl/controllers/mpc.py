@@ -68,10 +68,15 @@ _SOLVERS: dict[str, tuple[str, str, dict]] = {
         "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": 1e-9}}),
     # Extra plugins of this casadi build, for comparison.
     "daqp": ("daqp", "daqp", {}),
-    "qrqp": ("qrqp", "qrqp", {"print_iter": False, "print_header": False, "print_info": False}),
     "proxqp": ("proxqp", "proxqp", {}),
 }
 SOLVER_NAMES = tuple(_SOLVERS)
+#: casadi plugins that are not offered, and why (a clear error where a config names one)
+WITHDRAWN_SOLVERS: dict[str, str] = {
+    "qrqp": ("casadi 3.8.2's qrqp active-set method stops with 'Failed to calculate search direction' "
+             "on this condensed QP (14 to 15 of 41 lateral offsets in [-2.5, 2.5] m on a circle, with max_iter, "
+             "constr_viol_tol, dual_inf_tol or min_lam changed, warm or cold started; the other solvers: 0)"),
+}
 #: plugins whose zero-copy buffered call returns stale solutions in casadi 3.8.2 (checked in tests).
 _DIRECT_CALL_SOLVERS = frozenset({"hpipm"})
 REFERENCE_SAMPLINGS = ("arc_length", "time")
@@ -99,6 +104,9 @@ def available_solvers() -> list[str]:
 
 def check_solver(name: str) -> None:
     """A clear error for an unknown or unavailable solver name."""
+    if name in WITHDRAWN_SOLVERS:
+        raise ValueError(f"mpc: solver {name!r} is not offered: {WITHDRAWN_SOLVERS[name]}; "
+                         f"valid solvers: {', '.join(SOLVER_NAMES)} (available here: {', '.join(available_solvers())})")
     if name not in _SOLVERS:
         raise ValueError(f"mpc: unknown solver {name!r}; valid solvers: {', '.join(SOLVER_NAMES)} "
                          f"(available here: {', '.join(available_solvers())})")
