@@ -15,14 +15,12 @@ from torchrl.envs import EnvBase
 
 from envs.plants.base import Plant
 from glc_torchrl.reference import REF_COLUMNS, ReferenceTrajectory
+from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
 from glc_torchrl.tracks import Track, project, project_near, wrap_angle
 
 #: ``td["terminated_reason"]`` codes.
 TERMINATION_REASONS = ("running", "lap_completed", "off_track", "non_finite", "max_steps")
 RUNNING, LAP_COMPLETED, OFF_TRACK, NON_FINITE, MAX_STEPS = range(5)
-
-#: The steer command limit (rad) of the paper's CARLA set-up (|delta| <= 1 rad).
-STEER_LIMIT_RAD = 1.0
 
 #: Parameters the env itself reads (the plant reads the vehicle ones); filled with 0 if absent.
 ENV_PARAM_KEYS = ("steer_offset_rad", "pose_noise_std_m", "heading_noise_std_rad")

@@ -39,16 +39,13 @@ from torch import Tensor
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from glc_torchrl.models.graphs import DESIRED_MODES, desired_from_td, glc_inputs_from_td, gvm_inputs_from_td
+from glc_torchrl.models.graphs import (  # noqa: F401  (wrap_angle_t re-exported)
+    DESIRED_MODES, desired_from_td, glc_inputs_from_td, gvm_inputs_from_td, wrap_angle_t,
+)
+from glc_torchrl.models.bicycle import STEER_LIMIT_RAD  # noqa: F401  (re-exported)
 from glc_torchrl.models.gvm import GraphVehicleModel
 
 __all__ = ["GVMLoss", "GLCLoss", "smooth_l1", "state_from_td", "wrap_angle_t"]
-
-STEER_LIMIT_RAD = 1.0
-
-
-def wrap_angle_t(a: Tensor) -> Tensor:
-    return torch.atan2(torch.sin(a), torch.cos(a))
 
 
 def smooth_l1(e: Tensor, beta: float = 1.0) -> Tensor:

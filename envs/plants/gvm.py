@@ -23,11 +23,10 @@ from tensordict import TensorDictBase
 
 from envs.plants.base import Plant
 from glc_torchrl.models.graphs import gvm_inputs_from_td
+from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
 from glc_torchrl.models.gvm import GraphVehicleModel
 
 __all__ = ["GVMPlant"]
-
-_STEER_LIMIT_RAD = 1.0
 
 
 class GVMPlant(Plant):
@@ -47,7 +46,7 @@ class GVMPlant(Plant):
         if observation is None:
             raise ValueError("gvm plant: step needs the observation at step k (its graph G_m); "
                              "TrackEnv passes it because needs_observation is True")
-        steer = action[:, 0].clamp(-_STEER_LIMIT_RAD, _STEER_LIMIT_RAD)
+        steer = action[:, 0].clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
         throttle, brake = action[:, 1].clamp(0.0, 1.0), action[:, 2].clamp(0.0, 1.0)
         with torch.no_grad():
             x, ea = gvm_inputs_from_td(observation, steer, throttle, dt_s, dtype=torch.float32)

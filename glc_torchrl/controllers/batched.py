@@ -82,12 +82,11 @@ from glc_torchrl.models.graphs import (
     DESIRED_MODES,
     GVM_NODE_ORDER,
     _current_wheel_features,
-    _wrap,
     desired_from_td,
     glc_graph_inputs,
     gvm_graph_inputs,
 )
-from glc_torchrl.models.gvm import GraphVehicleModel
+from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 from glc_torchrl.objectives import STEER_LIMIT_RAD, wrap_angle_t
 
 __all__ = [
@@ -101,7 +100,6 @@ __all__ = [
 _F32, _F64 = torch.float32, torch.float64
 _BETA1, _BETA2, _EPS = 0.9, 0.999, 1e-8
 #: the bicycle prior's parameter keys (GraphVehicleModel reads them from ``params``)
-_BICYCLE_KEYS = ("wheelbase_m", "mass_kg", "drag_coef", "frontal_area_m2", "max_brake_decel_m_s2")
 
 
 class UnsupportedNetwork(ValueError):
@@ -385,7 +383,7 @@ class _Rows(_Obs):
         self.throttle = rows(g("throttle")).clamp(0.0, 1.0)
         self.brake = rows(g("brake")).clamp(0.0, 1.0)
         params = g("params")
-        self.params = {k: rows(params.get(k)) for k in (*self.GEOMETRY, *_BICYCLE_KEYS[1:])}
+        self.params = {k: rows(params.get(k)) for k in (*self.GEOMETRY, *BICYCLE_PARAM_KEYS[1:])}
         nxt = g("next")
         self.pose_next = rows(nxt.get("pose"))
         self.speed_next = rows(nxt.get("speed_m_s"))
@@ -427,7 +425,7 @@ class _Rows(_Obs):
         return out
 
     def bicycle_params(self) -> dict[str, Tensor]:
-        return {k: self.er(self.params[k]) for k in _BICYCLE_KEYS}
+        return {k: self.er(self.params[k]) for k in BICYCLE_PARAM_KEYS}
 
 
 class _PolicyCache:
@@ -536,7 +534,7 @@ class _GraphInputs:
         track = torch.stack([p["track_front_m"], p["track_front_m"], p["track_rear_m"], p["track_rear_m"]], dim=-1)
         ds = (d[..., 5] - obs.progress).unsqueeze(-1) + sx * (0.5 * p["wheelbase_m"]).unsqueeze(-1)
         dd = (-obs.lateral_error).unsqueeze(-1) + sy * 0.5 * track
-        theta = _wrap(d[..., 2] - ref_heading).unsqueeze(-1).expand_as(ds)
+        theta = wrap_angle_t(d[..., 2] - ref_heading).unsqueeze(-1).expand_as(ds)
         x = {"current": _current_wheel_features(obs.wheels_sd, obs.speed, obs.heading_error, obs.prev_steer).to(_F32),
              "desired": torch.stack([ds, dd, theta], dim=-1).to(_F32)}
         X = self.cp.nodes(x, obs.E, obs.R)
@@ -714,7 +712,7 @@ class _HandHead:
         r = lambda *s: torch.randn(*s, generator=gen, dtype=_F64)  # noqa: E731
         X, g, b = r(3, 2, 4), 1.0 + 0.1 * r(3, 2, 4), r(3, 2, 4)
         steer, thr, brk = 0.3 * r(3, 2), r(3, 2).abs(), r(3, 2).abs()
-        p = {k: 1.0 + r(3, 2).abs() for k in _BICYCLE_KEYS}
+        p = {k: 1.0 + r(3, 2).abs() for k in BICYCLE_PARAM_KEYS}
         f, fc, _ = _bicycle_fwd(X, _bicycle_held(steer, thr, brk, p))
         if not torch.equal(f, kinematic_bicycle_derivative(X, steer, thr, p, brk)):
             return False
@@ -1273,7 +1271,7 @@ class _Engine:
 #: the transition entries ``_Rows`` reads (``_read_batch``), key paths in a fixed order
 _ROW_PATHS: tuple = (
     "pose", "speed_m_s", "wheels_sd_m", "heading_error_rad", "prev_steer_cmd_rad", "lateral_error_m", "progress_s_m",
-    "desired", "steer_cmd_rad", "throttle", "brake", *(("params", k) for k in (*_Obs.GEOMETRY, *_BICYCLE_KEYS[1:])),
+    "desired", "steer_cmd_rad", "throttle", "brake", *(("params", k) for k in (*_Obs.GEOMETRY, *BICYCLE_PARAM_KEYS[1:])),
     ("next", "pose"), ("next", "speed_m_s"))
 #: where the geometry entries are in ``_ROW_PATHS``
 _GEOMETRY_AT = {k: _ROW_PATHS.index(("params", k)) for k in _Obs.GEOMETRY}

@@ -27,6 +27,7 @@ import torch
 
 __all__ = [
     "RHO_AIR_KG_M3",
+    "STEER_LIMIT_RAD",
     "TORCH_OPS",
     "MATH_OPS",
     "casadi_ops",
@@ -38,6 +39,10 @@ __all__ = [
 ]
 
 RHO_AIR_KG_M3 = 1.225
+
+#: The steer command limit (rad) of the paper's CARLA set-up, |delta| <= 1 rad: the env's action
+#: bound, the GLC's output range, the GVM plant's input clamp.
+STEER_LIMIT_RAD = 1.0
 
 #: torch tensors (batched, differentiable).
 TORCH_OPS = SimpleNamespace(sin=torch.sin, cos=torch.cos, tan=torch.tan, atan=torch.atan)

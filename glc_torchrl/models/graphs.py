@@ -128,7 +128,9 @@ _SIGN_X = (1.0, 1.0, -1.0, -1.0)  # front +, rear -
 _SIGN_Y = (1.0, -1.0, 1.0, -1.0)  # left +, right -
 
 
-def _wrap(a: Tensor) -> Tensor:
+def wrap_angle_t(a: Tensor) -> Tensor:
+    """Angles (rad) wrapped to (-pi, pi] by atan2(sin, cos): smooth, for the learned models' features
+    and losses (the env's float64 heading errors use ``glc_torchrl.tracks.wrap_angle``)."""
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
@@ -215,7 +217,7 @@ def glc_graph_inputs(wheels_sd_m: Tensor, speed_m_s: Tensor, heading_error_rad: 
     track = torch.stack([track_front_m, track_front_m, track_rear_m, track_rear_m], dim=-1)  # [B, 4]
     ds = (desired[..., 5] - progress_s_m).unsqueeze(-1) + sx * (0.5 * wheelbase_m).unsqueeze(-1)
     dd = (-lateral_error_m).unsqueeze(-1) + sy * 0.5 * track
-    theta = _wrap(desired[..., 2] - ref_heading_rad).unsqueeze(-1).expand_as(ds)
+    theta = wrap_angle_t(desired[..., 2] - ref_heading_rad).unsqueeze(-1).expand_as(ds)
     x = {
         "current": _current_wheel_features(wheels_sd_m, speed_m_s, heading_error_rad, prev_steer_rad),
         "desired": torch.stack([ds, dd, theta], dim=-1),
