@@ -32,7 +32,7 @@ from envs.builders import (  # noqa: E402
 )
 from envs.run_checks import check_run_config  # noqa: E402
 from glc_torchrl.results import write_failure_json, write_results_json  # noqa: E402
-from launch.run import USER_ERRORS, job_context  # noqa: E402
+from launch.run import USER_ERRORS, isolated_job, job_context  # noqa: E402
 
 
 def pretrain(cfg: DictConfig, force: bool = False) -> dict:
@@ -61,10 +61,20 @@ def main(cfg: DictConfig) -> float:
     with open_dict(cfg):
         force = bool(cfg.get("force", False))
     out_dir, in_sweep, label = job_context()
+
+    def work() -> float:
+        return pretrain_job(cfg, force, out_dir, in_sweep, label)
+
+    return isolated_job(work, out_dir, label) if in_sweep else work()
+
+
+def pretrain_job(cfg: DictConfig, force: bool, out_dir: str, in_sweep: bool, label: str) -> float:
+    """``pretrain`` as a Hydra job: a failure is one line and failure.json; in a sweep it returns NaN
+    so the other jobs go on (``glc_torchrl.results.SweepSummary`` names it)."""
     prefix = f"{label}: " if label else ""
     try:
         res = pretrain(cfg, force=force)
-    except Exception as e:  # noqa: BLE001  (in a sweep the other jobs go on; SweepSummary names this one)
+    except Exception as e:  # noqa: BLE001
         user = isinstance(e, USER_ERRORS)
         write_failure_json(out_dir, {"status": "failed", "error": str(e), "error_type": type(e).__name__,
                                      "job": label})

@@ -10,6 +10,8 @@ overall lateral RMSE (m) for sweepers.
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import platform
 import signal
@@ -56,38 +58,37 @@ class RunInterrupted(BaseException):
         self.signum = int(signum)
 
 
-@contextlib.contextmanager
-def _signals_interrupt():
-    """SIGINT and SIGTERM (what SLURM / Ray send) raise RunInterrupted in the main thread while the
-    block runs; the previous handlers come back after it."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+class _SignalGuard:
+    """While a lap runs, the first SIGINT or SIGTERM (what SLURM / Ray send) raises RunInterrupted
+    in the main thread; after ``defer()`` (the outputs are being written) and after a first signal,
+    further ones are only noted: an interrupted write would lose the run. The handlers stay
+    installed until the outputs are written, so no second signal finds Python's default handler."""
 
-    def handler(signum, frame):
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.fired = False
+        self.deferred = False
+        self._old: dict = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.fired or self.deferred:
+            return
+        self.fired = True
         raise RunInterrupted(signum)
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+    def defer(self) -> None:
+        self.deferred = True
 
+    def __enter__(self) -> "_SignalGuard":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
+        return self
 
-@contextlib.contextmanager
-def _signals_deferred():
-    """While the outputs of an interrupted run are written, a second signal is noted, not obeyed
-    (an interrupted write would lose the run)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.signal(s, lambda signum, frame: None) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
+    def __exit__(self, *exc) -> bool:
+        for s, h in self._old.items():
             signal.signal(s, h)
+        return False
 
 
 def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
@@ -136,22 +137,25 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
     t_start = time.perf_counter()
-    try:
-        with _signals_interrupt(), _progress(cfg, reference.lap_waypoints) as bar:
-            for batch in collector:
-                for learner in learners:  # the GVM then the GLC learn from this transition
-                    learner.online_update(batch)
-                n_new = recorder.add(batch, mcap)
-                bar.update(n_new)
-                if recorder.all_done:
-                    break
-    except RunInterrupted as e:
-        interrupt = e  # keep what was driven so far: it is written below
-    except KeyboardInterrupt:  # SIGINT where no handler could be installed (not the main thread)
-        interrupt = RunInterrupted(signal.SIGINT)
-    except Exception as e:  # noqa: BLE001  (written below, then raised: a failure loses nothing driven)
-        error = e
-    with _signals_deferred():
+    with _SignalGuard() as guard:
+        try:
+            try:
+                with _progress(cfg, reference.lap_waypoints) as bar:
+                    for batch in collector:
+                        for learner in learners:  # the GVM then the GLC learn from this transition
+                            learner.online_update(batch)
+                        n_new = recorder.add(batch, mcap)
+                        bar.update(n_new)
+                        if recorder.all_done:
+                            break
+            finally:
+                guard.defer()  # from here on a signal is noted, not obeyed: the outputs get written
+        except RunInterrupted as e:
+            interrupt = e  # keep what was driven so far: it is written below
+        except KeyboardInterrupt:  # SIGINT where no handler could be installed (not the main thread)
+            interrupt = RunInterrupted(signal.SIGINT)
+        except Exception as e:  # noqa: BLE001  (written below, then raised: a failure loses nothing driven)
+            error = e
         try:
             collector.shutdown()
         finally:
@@ -459,6 +463,65 @@ def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, su
     return float("inf") if rmse is None else float(rmse)
 
 
+def isolated_job(work, out_dir: str, job_label: str) -> float:
+    """Run ``work()`` (a sweep job) in a forked child process and wait for it, so that a job that
+    dies (killed, out of memory, a crash in native code) costs only itself: in a joblib worker, a
+    dead worker ends the whole sweep and kills its neighbours mid-lap. A dead child leaves
+    ``failure.json`` naming the signal; SIGINT / SIGTERM given to this process go to the child, which
+    writes its outputs, and its exit status (130 / 143) ends the sweep. Without ``os.fork``
+    (Windows) the job runs in this process."""
+    if not hasattr(os, "fork") or threading.current_thread() is not threading.main_thread():
+        return work()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: run the job, report its value, never return into the launcher
+        os.close(read_fd)
+        code, value = 1, float("nan")
+        try:
+            value, code = work(), 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else 1
+        except BaseException:  # noqa: BLE001
+            traceback.print_exc()
+        finally:
+            with contextlib.suppress(Exception):
+                os.write(write_fd, json.dumps({"value": value}).encode())
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    os.close(write_fd)
+
+    def forward(signum, frame):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        _, status = os.waitpid(pid, 0)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    with os.fdopen(read_fd, "rb") as f:
+        reply = f.read()
+    if os.WIFSIGNALED(status):
+        name = signal.Signals(os.WTERMSIG(status)).name
+        why = f"the job process died of {name} (killed from outside, out of memory, or a crash in native code)"
+        if not (Path(out_dir) / "results.json").exists():
+            write_failure_json(out_dir, {"status": "failed", "error": why, "job": job_label})
+        print(f"error: {job_label}: {why}", file=sys.stderr)
+        return float("nan")
+    code = os.WEXITSTATUS(status)
+    if code != 0:  # an interrupt (130, 143) or an error the job could not report: stop here too
+        raise SystemExit(code)
+    try:
+        value = json.loads(reply.decode())["value"]
+    except (ValueError, KeyError):
+        value = None
+    return float("nan") if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
+
+
 def job_context() -> tuple[str, bool, str]:
     """(output folder, in a sweep, a label naming the job: its number and overrides)."""
     from hydra.types import RunMode
@@ -472,7 +535,11 @@ def job_context() -> tuple[str, bool, str]:
 @hydra.main(version_base=None, config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     out_dir, in_sweep, label = job_context()
-    return run_job(cfg, out_dir, in_sweep=in_sweep, job_label=label, summary=print_summary)
+
+    def work() -> float:
+        return run_job(cfg, out_dir, in_sweep=in_sweep, job_label=label, summary=print_summary)
+
+    return isolated_job(work, out_dir, label) if in_sweep else work()
 
 
 if __name__ == "__main__":

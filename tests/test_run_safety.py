@@ -258,3 +258,37 @@ def test_error_during_the_lap_writes_what_was_driven_then_raises(tmp_path, track
     assert len(pd.read_csv(tmp_path / "trace.csv")) == 10
     with open(tmp_path / "run.mcap", "rb") as f:
         assert make_reader(f).get_summary().statistics.message_count > 0
+
+
+def test_sweep_job_killed_from_outside_costs_only_itself(tmp_path, tracks_dir):
+    """A job that dies (SIGKILL: what the kernel's out-of-memory killer sends) in a joblib sweep:
+    each job runs in its own forked process, so the worker survives, the job beside it completes
+    with its outputs, the dead one has failure.json naming the signal, and the sweep exits 1."""
+    psutil = pytest.importorskip("psutil")
+
+    sweep = tmp_path / "sweep"
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir))
+    # commonroad_mb laps of 600 steps: long enough to be killed mid-lap on a fast machine too
+    proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "-m", "hydra/launcher=joblib",
+                             "hydra.launcher.n_jobs=2", "track=kyalami", "perturb=none,D1", "plant=commonroad_mb",
+                             "run.progress=false", "run.max_steps=600", f"hydra.sweep.dir={sweep}"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 180
+    while len(list(sweep.glob("*/run.mcap"))) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    jobs = []  # the job processes: children of the joblib workers, grandchildren of the sweep
+    while not jobs and time.time() < deadline:
+        jobs = [g for w in psutil.Process(proc.pid).children() for g in w.children()]
+        time.sleep(0.1)
+    victim = jobs[0]
+    victim.kill()
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, err
+    dead = [d for d in sweep.iterdir() if (d / "failure.json").is_file()]
+    alive = [d for d in sweep.iterdir() if (d / "results.json").is_file()]
+    assert len(dead) == 1 and len(alive) == 1, err
+    assert "died of SIGKILL" in json.loads((dead[0] / "failure.json").read_text())["error"]
+    res = json.loads((alive[0] / "results.json").read_text())
+    assert res["steps"] == 600 and len(pd.read_csv(alive[0] / "trace.csv")) == 600
+    assert "died of SIGKILL" in err and "1 of 2 jobs completed" in err
