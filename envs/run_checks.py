@@ -7,7 +7,8 @@
 - ``track=file`` without ``track.path``, a ``track.path`` that is a folder or does not exist;
 - a perturbation that the plant cannot feel (``perturb=D2`` edits the tire friction, which the
   ``kinematic`` plant does not model);
-- an MPC horizon longer than the reference window the env provides.
+- an MPC horizon longer than the reference window the env provides;
+- (``group_list_errors``, from the command line) a list given for a one-option group.
 
 :class:`RunConfigCheck` is the Hydra callback (``conf/config.yaml``) that runs it right after
 composition, before Hydra creates the output folder: a refused run leaves nothing behind.
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from envs.perturbations import PerturbationError, check_applies
 from envs.plants import PLANTS, plant_class
@@ -60,6 +61,25 @@ def _combination_errors(cfg: Any) -> list[str]:
     return errors
 
 
+#: config groups of which a run takes one option
+SINGLE_CHOICE_GROUPS = ("controller", "track", "vehicle", "plant", "perturb", "run", "logger")
+
+
+def group_list_errors(overrides: Sequence[str]) -> list[str]:
+    """A list given for a one-option group (``'perturb=[D1,D2]'``): Hydra merges the options into
+    one config, so the last one's values win and the run would be labelled with them alone."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    errors = []
+    for o in OverridesParser.create().parse_overrides(list(overrides)):
+        group = o.key_or_group
+        if group in SINGLE_CHOICE_GROUPS and not o.is_sweep_override() and isinstance(o.value(), list):
+            errors.append(f"{o.input_line}: the {group} group takes one option (Hydra would merge the list into "
+                          f"one config, the last option's values winning); pick one, or sweep them: "
+                          f"-m {group}={','.join(str(v) for v in o.value())}")
+    return errors
+
+
 def check_run_config(cfg: Any) -> None:
     """ConfigValueError listing every out-of-range value and inapplicable combination of ``cfg``."""
     errors = []
@@ -81,6 +101,9 @@ class RunConfigCheck(_HydraCallback):
 
     def on_run_start(self, config, **kwargs) -> None:
         try:
+            errors = group_list_errors(config.hydra.overrides.task)
+            if errors:
+                raise ConfigValueError("; ".join(errors))
             check_run_config(config)
         except ConfigValueError as e:
             print(f"error: {e}", file=sys.stderr)

@@ -36,10 +36,11 @@ import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
 from envs.builders import (  # noqa: E402
     make_env, make_perturbed_params, make_plant, make_policy, make_reference, make_track, make_vehicle,
 )
-from envs.run_checks import check_run_config  # noqa: E402
+from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
 from envs.track_env import TERMINATION_REASONS  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
 from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
+from glc_torchrl.validation import ConfigValueError  # noqa: E402
 from glc_torchrl.reference import REF_HEADING, REF_X, REF_Y, segment_is_turn  # noqa: E402
 from glc_torchrl.results import (  # noqa: E402
     check_fresh_dir, check_writable_dir, write_failure_json, write_results_json, write_trace_csv,
@@ -430,6 +431,9 @@ def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, su
     """
     prefix = f"{job_label}: " if job_label else ""
     try:
+        list_errors = group_list_errors(HydraConfig.get().overrides.task)
+        if list_errors:
+            raise ConfigValueError("; ".join(list_errors))
         res = run(cfg, out_dir)
     except (RunInterrupted, KeyboardInterrupt) as e:  # before anything was driven
         name = str(e) if isinstance(e, RunInterrupted) else "SIGINT"

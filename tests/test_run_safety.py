@@ -117,6 +117,14 @@ def test_perturbation_the_plant_cannot_feel_is_refused():
         check_applies("D2", "kinematic", plant_class("kinematic").param_keys)
 
 
+def test_a_list_for_a_one_option_group_is_refused_but_a_sweep_is_not():
+    from envs.run_checks import group_list_errors
+
+    assert group_list_errors(["perturb=D1,D2", "track=kyalami", "run.row_perturbs=[none,D1]", "+experiment=paper"]) == []
+    errors = group_list_errors(["perturb=[D1,D2]", "vehicle=[tesla_model3,toyota_prius]"])
+    assert len(errors) == 2 and "-m perturb=D1,D2" in errors[0] and "vehicle group" in errors[1]
+
+
 def test_reference_refuses_a_lap_too_slow_to_allocate(stadium_track):
     from glc_torchrl.reference import build_reference
 
@@ -143,6 +151,7 @@ def _cli(args, cwd, tracks_dir, **kw):
     (["track=file", "track.path={folder}"], "is a folder"),
     (["+vehicle.overrides.mass_kg=-1"], "vehicle.overrides.mass_kg = -1.0 is out of range: must be in [100, 50000]"),
     (["perturb=D2", "plant=kinematic"], "has no effect on plant=kinematic"),
+    (["perturb=[D1,D2]"], "perturb=[D1,D2]: the perturb group takes one option"),  # Hydra would keep D2 alone
 ])
 def test_cli_refuses_bad_values_in_one_line_before_writing_anything(tmp_path, tracks_dir, args, needle):
     out = tmp_path / "out"
