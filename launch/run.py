@@ -378,24 +378,41 @@ def _open_mcap(cfg, out: Path, track):
 
 
 class _progress:
+    """A tqdm bar on a terminal; elsewhere (a log file, a scheduler's output) one line every
+    ``LINE_EVERY_PERCENT`` of the lap instead of a carriage-return update every few steps."""
+
+    LINE_EVERY_PERCENT = 10
+
     def __init__(self, cfg, total: int):
         self.enabled = bool(cfg.run.progress)
-        self.total = total
+        self.total = max(1, int(total))
         self.desc = f"{cfg.controller.name} {cfg.track.name} {cfg.perturb.name}"
+        self.bar = None
+        self.done = 0
+        self.next_line = self.LINE_EVERY_PERCENT
 
     def __enter__(self):
-        if self.enabled:
+        if self.enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
             self.bar = tqdm(total=self.total, desc=self.desc, unit="step")
         return self
 
     def update(self, n: int) -> None:
-        if self.enabled:
+        if not self.enabled:
+            return
+        if self.bar is not None:
             self.bar.update(n)
+            return
+        self.done += n
+        percent = 100 * self.done // self.total
+        if percent >= self.next_line:
+            print(f"{self.desc}: {min(percent, 100)}% of a lap ({min(self.done, self.total)}/{self.total} steps)", file=sys.stderr,
+                  flush=True)
+            self.next_line = (percent // self.LINE_EVERY_PERCENT + 1) * self.LINE_EVERY_PERCENT
 
     def __exit__(self, *exc):
-        if self.enabled:
+        if self.bar is not None:
             self.bar.close()
         return False
 

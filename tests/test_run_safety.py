@@ -301,3 +301,20 @@ def test_sweep_job_killed_from_outside_costs_only_itself(tmp_path, tracks_dir):
     res = json.loads((alive[0] / "results.json").read_text())
     assert res["steps"] == 600 and len(pd.read_csv(alive[0] / "trace.csv")) == 600
     assert "died of SIGKILL" in err and "1 of 2 jobs completed" in err
+
+
+def test_progress_off_a_terminal_is_a_line_every_ten_percent(capsys):
+    from types import SimpleNamespace
+
+    from launch.run import _progress
+
+    cfg = SimpleNamespace(run=SimpleNamespace(progress=True), controller=SimpleNamespace(name="stanley"),
+                          track=SimpleNamespace(name="kyalami"), perturb=SimpleNamespace(name="none"))
+    with _progress(cfg, total=4526) as bar:  # pytest's captured stderr is not a terminal
+        for _ in range(227):
+            bar.update(20)
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert "\r" not in err and len(lines) == 10, err
+    assert lines[0] == "stanley kyalami none: 10% of a lap (460/4526 steps)"
+    assert lines[-1] == "stanley kyalami none: 100% of a lap (4526/4526 steps)"
