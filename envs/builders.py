@@ -174,7 +174,11 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
         pretrain_stats = state.get("pretrain")
     else:
         from envs.pretraining import pretrain_learner
+        from glc_torchrl.results import check_writable_dir
 
+        if ckpt is not None:  # before minutes of pre-training, not after
+            check_writable_dir(ckpt.parent, "checkpoint folder",
+                               "; give controller.checkpoint=none (no file), another path, or set GLC_CACHE_DIR")
         pretrain_stats = pretrain_learner(learner, cfg, plant, nominal_params[:1].clone(), dt_s)
         source = "pretrained"
         if ckpt is not None:

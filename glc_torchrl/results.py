@@ -25,16 +25,21 @@ class OutputPathError(OSError):
     """The output folder cannot be written; raised before a run starts."""
 
 
-def check_writable_dir(path: str | os.PathLike) -> Path:
-    """Create ``path`` if needed and prove it writable; OutputPathError naming it otherwise."""
+def check_writable_dir(path: str | os.PathLike, what: str = "output folder", hint: str = "") -> Path:
+    """Create ``path`` if needed and prove it writable; OutputPathError naming it (as ``what``) otherwise."""
     p = Path(path)
+    existing = p
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise OutputPathError(f"{what} {str(p)!r} cannot be created: {str(existing)!r} is a file, not a folder{hint}")
     try:
         p.mkdir(parents=True, exist_ok=True)
         probe = p / ".write_probe"
         probe.write_text("ok")
         probe.unlink()
     except OSError as e:
-        raise OutputPathError(f"output folder {str(p)!r} is not writable: {e.strerror or e}") from None
+        raise OutputPathError(f"{what} {str(p)!r} is not writable: {e.strerror or e}{hint}") from None
     return p
 
 

@@ -318,3 +318,20 @@ def test_progress_off_a_terminal_is_a_line_every_ten_percent(capsys):
     assert "\r" not in err and len(lines) == 10, err
     assert lines[0] == "stanley kyalami none: 10% of a lap (460/4526 steps)"
     assert lines[-1] == "stanley kyalami none: 100% of a lap (4526/4526 steps)"
+
+
+def test_unwritable_checkpoint_is_refused_before_pretraining(tmp_path, tracks_dir, monkeypatch):
+    import envs.pretraining
+    from glc_torchrl.results import OutputPathError
+    from launch.run import run
+
+    def must_not_run(*a, **k):
+        raise AssertionError("pre-training started although its checkpoint cannot be written")
+
+    monkeypatch.setattr(envs.pretraining, "pretrain_learner", must_not_run)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    cfg = _compose(["controller=glc", "track=kyalami", "run.max_steps=5", "run.progress=false",
+                    f"controller.checkpoint={blocker / 'glc.pt'}"])
+    with pytest.raises(OutputPathError, match="checkpoint folder .* is a file, not a folder"):
+        run(cfg, tmp_path / "out")
