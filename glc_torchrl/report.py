@@ -954,9 +954,10 @@ class ReportCallback(_HydraCallback):
     ``hydra.callbacks.report.enabled=false``; on for any sweep with
     ``+hydra.callbacks.report._target_=glc_torchrl.report.ReportCallback``.
 
-    Hydra calls ``on_multirun_end`` only when every job succeeded; when a job raised, the sweep
-    stops with that error, so the report is then written at exit (atexit) of the launching
-    process, with the failed cells marked.
+    A failed job never ends the sweep (``launch/run.py: run_job`` records it in failure.json), so
+    ``on_multirun_end`` writes the report with the failed cells marked and their reasons; a sweep
+    that did not end normally (interrupted, a launcher error) gets it at exit (atexit) of the
+    launching process. Forked job processes leave with ``os._exit`` and never write it.
     """
 
     def __init__(self, enabled: bool = True, figures: bool = True, out: str | None = None,
