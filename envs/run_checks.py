@@ -99,6 +99,26 @@ class RunConfigCheck(_HydraCallback):
     recorded in its folder, and the jobs beside it run.
     """
 
+    def on_multirun_start(self, config, **kwargs) -> None:
+        """The sweep's worker count (``GLC_N_JOBS`` for the parallel launcher) before any job starts."""
+        import os
+
+        from omegaconf import OmegaConf
+
+        launcher = config.hydra.get("launcher")
+        if launcher is None or "n_jobs" not in launcher:
+            return
+        env = os.environ.get("GLC_N_JOBS")
+        origin = f" (GLC_N_JOBS={env!r})" if env is not None else ""
+        try:
+            n = OmegaConf.select(launcher, "n_jobs", throw_on_resolution_failure=True)
+        except Exception:  # noqa: BLE001  (an interpolation that cannot resolve: a non-integer GLC_N_JOBS)
+            n = env
+        if isinstance(n, bool) or not isinstance(n, int) or n == 0:
+            print(f"error: hydra.launcher.n_jobs = {n!r}{origin} must be a non-zero integer: the number of "
+                  "parallel jobs, or -1 for one per core", file=sys.stderr)
+            raise SystemExit(2)
+
     def on_run_start(self, config, **kwargs) -> None:
         try:
             errors = group_list_errors(config.hydra.overrides.task)

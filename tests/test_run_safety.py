@@ -335,3 +335,15 @@ def test_unwritable_checkpoint_is_refused_before_pretraining(tmp_path, tracks_di
                     f"controller.checkpoint={blocker / 'glc.pt'}"])
     with pytest.raises(OutputPathError, match="checkpoint folder .* is a file, not a folder"):
         run(cfg, tmp_path / "out")
+
+
+@pytest.mark.parametrize("n_jobs", ["0", "abc"])
+def test_bad_worker_count_is_refused_before_the_sweep(tmp_path, tracks_dir, n_jobs):
+    sweep = tmp_path / "sweep"
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir), GLC_N_JOBS=n_jobs)
+    p = subprocess.run([sys.executable, str(ROOT / "launch" / "run.py"), "-m", "hydra/launcher=parallel", "run=quick",
+                        f"hydra.sweep.dir={sweep}"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert f"error: hydra.launcher.n_jobs = {n_jobs if n_jobs == '0' else repr(n_jobs)} (GLC_N_JOBS='{n_jobs}') must be" \
+        in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not sweep.exists()
