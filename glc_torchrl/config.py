@@ -73,7 +73,7 @@ class MPCConfig(ControllerConfig):
     """LTV-MPC, steering only (paper V-B-1); see glc_torchrl/controllers/mpc.py."""
 
     name: str = "mpc"
-    horizon: int = in_range(40, "[1, 400]")  # p; at most env.horizon (the reference comes from ref_window)
+    horizon: int = in_range(40, "[2, 400]")  # p (the condensed QP needs two moves); at most env.horizon (the reference comes from ref_window)
     q_pos: float = in_range(2.5, "[0, 1e6]")  # Q = diag(q_pos, q_pos) on (x, y), k = 1..p-1
     qf_pos: float = in_range(3.5, "[0, 1e6]")  # Q_f at k = p
     r_steer: float = in_range(1.0, "[0, 1e6]")  # R_d on delta_k
@@ -103,7 +103,7 @@ class EnvConfig:
 class RunConfig:
     seed: int = in_range(0, "[0, 4294967295]")
     max_steps: Optional[int] = in_range(None, "[1, 10000000]")  # None: three reference lap times
-    batch_size: int = in_range(1, "[1, 1000000]")  # envs in the batch (identical conditions unless a sweep says otherwise)
+    batch_size: int = in_range(1, "[1, 65536]")  # envs in the batch (identical conditions unless a sweep says otherwise)
     # batched mode: one env row per perturbation name (e.g. [none, D1, D2]), each row a cell with its
     # own results in rows/<i>_<name>/ (controllers with online learners keep one learner per row)
     row_perturbs: Optional[List[str]] = None

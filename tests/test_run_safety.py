@@ -145,7 +145,7 @@ def _cli(args, cwd, tracks_dir, **kw):
     (["reference.v_max_m_s=0"], "reference.v_max_m_s = 0.0 is out of range: must be in [0.5, 150] m/s"),
     (["env.dt_s=0"], "env.dt_s = 0.0 is out of range: must be in (0, 1] s"),
     (["env.dt_s=-0.1"], "env.dt_s = -0.1 is out of range"),
-    (["run.batch_size=0"], "run.batch_size = 0 is out of range: must be in [1, 1000000]"),
+    (["run.batch_size=0"], "run.batch_size = 0 is out of range: must be in [1, 65536]"),
     (["run.max_steps=-5"], "run.max_steps = -5 is out of range"),
     (["track=file"], "track=file needs a file: add track.path="),
     (["track=file", "track.path={folder}"], "is a folder"),
