@@ -451,7 +451,8 @@ def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, su
         list_errors = group_list_errors(HydraConfig.get().overrides.task)
         if list_errors:
             raise ConfigValueError("; ".join(list_errors))
-        res = run(cfg, out_dir)
+        with _SignalGuard():  # SIGTERM during set-up (pre-training) ends the job as cleanly as SIGINT
+            res = run(cfg, out_dir)
     except (RunInterrupted, KeyboardInterrupt) as e:  # before anything was driven
         name = str(e) if isinstance(e, RunInterrupted) else "SIGINT"
         write_failure_json(out_dir, {"status": "interrupted", "error": f"{name} before the lap started",
@@ -514,7 +515,10 @@ def isolated_job(work, out_dir: str, job_label: str) -> float:
             os._exit(code)
     os.close(write_fd)
 
+    forwarded: list[int] = []
+
     def forward(signum, frame):
+        forwarded.append(signum)
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signum)
 
@@ -526,6 +530,8 @@ def isolated_job(work, out_dir: str, job_label: str) -> float:
             signal.signal(s, h)
     with os.fdopen(read_fd, "rb") as f:
         reply = f.read()
+    if forwarded and (os.WIFSIGNALED(status) or os.WEXITSTATUS(status) != 0):
+        raise SystemExit(128 + int(forwarded[0]))  # the sweep itself was interrupted: stop it
     if os.WIFSIGNALED(status):
         name = signal.Signals(os.WTERMSIG(status)).name
         why = f"the job process died of {name} (killed from outside, out of memory, or a crash in native code)"

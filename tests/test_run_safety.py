@@ -347,3 +347,24 @@ def test_bad_worker_count_is_refused_before_the_sweep(tmp_path, tracks_dir, n_jo
     assert f"error: hydra.launcher.n_jobs = {n_jobs if n_jobs == '0' else repr(n_jobs)} (GLC_N_JOBS='{n_jobs}') must be" \
         in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not sweep.exists()
+
+
+def test_sigterm_during_pretraining_ends_the_run_with_a_record(tmp_path, tracks_dir):
+    """Before the lap (GLC pre-training takes about a minute): exit 143 within seconds and a
+    failure.json saying so, not a process killed without a trace."""
+    out = tmp_path / "out"
+    env = dict(os.environ, GLC_TRACKS_DIR=str(tracks_dir), GLC_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, str(ROOT / "launch" / "run.py"), "controller=glc", "controller.checkpoint=none",
+                             "track=kyalami", "run.progress=false", f"hydra.run.dir={out}"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / ".hydra").is_dir() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(3.0)  # into the pre-training
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "interrupted by SIGTERM before the lap started" in err
+    failure = json.loads((out / "failure.json").read_text())
+    assert failure["status"] == "interrupted" and "SIGTERM" in failure["error"]
+    assert not (out / "results.json").exists()
