@@ -17,11 +17,11 @@ composition, before Hydra creates the output folder: a refused run leaves nothin
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 from typing import Any, Sequence
 
 from envs.perturbations import PerturbationError, check_applies
 from envs.plants import PLANTS, plant_class
+from glc_torchrl.tracks.io import track_file_problem
 from glc_torchrl.validation import ConfigValueError, check_config
 
 try:  # Hydra is a dependency of the launchers, not of the library's core
@@ -38,11 +38,9 @@ def _combination_errors(cfg: Any) -> list[str]:
     if track is not None and str(track.get("name")) == "file" and not track.get("path"):
         errors.append("track=file needs a file: add track.path=/path/to/circuit.geojson (or .csv, .xodr)")
     elif track is not None and track.get("path"):
-        path = Path(str(track.path)).expanduser()
-        if path.is_dir():
-            errors.append(f"track.path = {str(path)!r} is a folder; give a .geojson, .csv or .xodr file")
-        elif not path.is_file():
-            errors.append(f"track.path = {str(path)!r}: track file {path} does not exist")
+        problem = track_file_problem(str(track.path))
+        if problem:
+            errors.append(f"track.path = {str(track.path)!r}: {problem}")
     plant = str(cfg.plant.name) if cfg.get("plant") is not None else None
     names = list(cfg.run.get("row_perturbs") or []) if cfg.get("run") is not None else []
     if not names and cfg.get("perturb") is not None:

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from glc_torchrl.results import read_failure
+
 #: The paper's numbers (a copy of shared/paper/paper_results.csv, packaged with the project).
 PAPER_CSV = Path(__file__).resolve().parent / "data" / "paper_results.csv"
 
@@ -97,12 +99,8 @@ def failed_record(config: Mapping[str, Any], *, job_dir: str | os.PathLike | Non
                   overrides: Sequence[str] | None = None, mtime: float = 0.0) -> dict:
     """A job that left its Hydra config but no results.json (it raised, or was killed); ``error``
     is the reason its failure.json gives (None: the process died without one)."""
-    error = None
-    if job_dir is not None and (Path(job_dir) / "failure.json").is_file():
-        try:
-            error = json.loads((Path(job_dir) / "failure.json").read_text()).get("error")
-        except (OSError, ValueError, AttributeError):
-            error = "failure.json is unreadable"
+    fail = read_failure(job_dir) if job_dir is not None else None
+    error = None if fail is None else fail.get("error", "failure.json is unreadable")
     return {
         "error": error,
         "track": _track_label(_get(config, "track", "name"), config.get("track")),

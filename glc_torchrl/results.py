@@ -25,12 +25,18 @@ class OutputPathError(OSError):
     """The output folder cannot be written; raised before a run starts."""
 
 
+def nearest_existing(path: str | os.PathLike) -> Path:
+    """``path`` itself or its nearest ancestor that exists (what decides whether it can be made)."""
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
 def check_writable_dir(path: str | os.PathLike, what: str = "output folder", hint: str = "") -> Path:
     """Create ``path`` if needed and prove it writable; OutputPathError naming it (as ``what``) otherwise."""
     p = Path(path)
-    existing = p
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
+    existing = nearest_existing(p)
     if existing.exists() and not existing.is_dir():
         raise OutputPathError(f"{what} {str(p)!r} cannot be created: {str(existing)!r} is a file, not a folder{hint}")
     try:
@@ -123,10 +129,7 @@ class OutputDirCheck(_HydraCallback):
         import sys
 
         p = Path(path)
-        # The nearest existing ancestor must be a writable folder.
-        probe = p
-        while not probe.exists() and probe != probe.parent:
-            probe = probe.parent
+        probe = nearest_existing(p)  # it must be a writable folder
         if not probe.is_dir() or not os.access(probe, os.W_OK):
             why = "is not a folder" if probe.exists() and not probe.is_dir() else "is not writable"
             print(f"error: output folder {str(p)!r} cannot be created: {str(probe)!r} {why}", file=sys.stderr)
@@ -191,13 +194,22 @@ def job_status(job_dir: str | os.PathLike) -> dict:
             reason = res.get("terminated_reason") if isinstance(res, dict) else None
             return {**rec, "status": "interrupted" if reason == "interrupted" else "completed",
                     "terminated_reason": reason}
-    if (job / "failure.json").is_file():
-        try:
-            fail = json.loads((job / "failure.json").read_text())
-        except (OSError, ValueError):
-            fail = {}
+    fail = read_failure(job)
+    if fail is not None:
         return {**rec, "status": fail.get("status", "failed"), "error": fail.get("error", "failure.json unreadable")}
     return {**rec, "status": "failed", "error": "no results.json and no failure.json: the job process died"}
+
+
+def read_failure(job_dir: str | os.PathLike) -> dict | None:
+    """The job folder's failure.json (``{}`` if unreadable), None where there is none."""
+    path = Path(job_dir) / "failure.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 def _read_overrides(path: Path) -> list[str]:

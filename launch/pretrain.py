@@ -13,7 +13,6 @@ pre-training depends on). ``+force=true`` pre-trains again over an existing file
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,8 +30,8 @@ from envs.builders import (  # noqa: E402
     glc_checkpoint_path, make_glc_learner, make_perturbed_params, make_plant, make_vehicle,
 )
 from envs.run_checks import check_run_config  # noqa: E402
-from glc_torchrl.results import write_failure_json, write_results_json  # noqa: E402
-from launch.run import USER_ERRORS, isolated_job, job_context  # noqa: E402
+from glc_torchrl.results import write_results_json  # noqa: E402
+from launch.run import isolated_job, job_context, job_failed  # noqa: E402
 
 
 def pretrain(cfg: DictConfig, force: bool = False) -> dict:
@@ -69,23 +68,12 @@ def main(cfg: DictConfig) -> float:
 
 
 def pretrain_job(cfg: DictConfig, force: bool, out_dir: str, in_sweep: bool, label: str) -> float:
-    """``pretrain`` as a Hydra job: a failure is one line and failure.json; in a sweep it returns NaN
-    so the other jobs go on (``glc_torchrl.results.SweepSummary`` names it)."""
-    prefix = f"{label}: " if label else ""
+    """``pretrain`` as a Hydra job: a failure is one line and failure.json (``job_failed``); in a
+    sweep it returns NaN so the other jobs go on (``glc_torchrl.results.SweepSummary`` names it)."""
     try:
         res = pretrain(cfg, force=force)
     except Exception as e:  # noqa: BLE001
-        user = isinstance(e, USER_ERRORS)
-        write_failure_json(out_dir, {"status": "failed", "error": str(e), "error_type": type(e).__name__,
-                                     "job": label})
-        if os.environ.get("GLC_DEBUG") and not in_sweep:
-            raise
-        print(f"error: {prefix}{e}", file=sys.stderr)
-        if in_sweep:
-            return float("nan")
-        if not user:
-            raise
-        raise SystemExit(2) from None
+        return job_failed(e, out_dir, in_sweep=in_sweep, job_label=label)
     write_results_json(Path(out_dir) / "pretrain.json", res)
     print(f"{res['variant']} GVM+GLC for {res['vehicle']} on {res['plant']}: {res['source']} in "
           f"{res['wall_s']:.1f} s -> {res['checkpoint']}")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import platform
 import signal
@@ -313,8 +312,6 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, e
     results.json and trace.csv go to ``rows/<i>_<name>/`` as a one-job-per-cell run would write them
     (per-row learner statistics where the policy reports them under ``gvm.rows``). The job's
     results.json is not written (the report reads the rows); ``batch_index.json`` lists them."""
-    import json
-
     index, cells = [], []
     for i, name in enumerate(names):
         trace = recorder.trace(row=i)
@@ -460,20 +457,7 @@ def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, su
         print(f"error: {prefix}interrupted by {name} before the lap started", file=sys.stderr)
         raise SystemExit(128 + int(getattr(signal.Signals, name))) from None
     except Exception as e:  # noqa: BLE001
-        user = isinstance(e, USER_ERRORS)
-        write_failure_json(out_dir, {"status": "failed", "error": f"{e}" if user else f"{type(e).__name__}: {e}",
-                                     "error_type": type(e).__name__, "job": job_label,
-                                     "traceback": traceback.format_exc()})
-        if os.environ.get("GLC_DEBUG") and not in_sweep:  # the full traceback, for developers
-            raise
-        print(f"error: {prefix}{e}" if user else f"error: {prefix}{type(e).__name__}: {e}", file=sys.stderr)
-        if not user:
-            traceback.print_exc()
-        elif not in_sweep:
-            print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
-        if in_sweep:
-            return float("nan")
-        raise SystemExit(2 if user else 1) from None
+        return job_failed(e, out_dir, in_sweep=in_sweep, job_label=job_label)
     for cell in res.get("cells") or [res]:
         summary(cell)
     print(f"outputs: {out_dir}")
@@ -483,6 +467,26 @@ def run_job(cfg: DictConfig, out_dir: str, *, in_sweep: bool, job_label: str, su
         raise SystemExit(128 + int(getattr(signal.Signals, name)))
     rmse = res["metrics"]["overall"]["rmse_m"]
     return float("inf") if rmse is None else float(rmse)
+
+
+def job_failed(e: Exception, out_dir: str, *, in_sweep: bool, job_label: str) -> float:
+    """A job's error (call inside its ``except``): ``failure.json`` and one line naming the job; a
+    user error exits 2, any other prints its traceback and exits 1; in a sweep it returns NaN so
+    the jobs beside it go on. ``GLC_DEBUG=1`` re-raises outside sweeps."""
+    user = isinstance(e, USER_ERRORS)
+    what = f"{e}" if user else f"{type(e).__name__}: {e}"
+    write_failure_json(out_dir, {"status": "failed", "error": what, "error_type": type(e).__name__,
+                                 "job": job_label, "traceback": traceback.format_exc()})
+    if os.environ.get("GLC_DEBUG") and not in_sweep:  # the full traceback, for developers
+        raise e
+    print(f"error: {job_label}: {what}" if job_label else f"error: {what}", file=sys.stderr)
+    if not user:
+        traceback.print_exc()
+    elif not in_sweep:
+        print("(set GLC_DEBUG=1 for the full traceback)", file=sys.stderr)
+    if in_sweep:
+        return float("nan")
+    raise SystemExit(2 if user else 1) from None
 
 
 def isolated_job(work, out_dir: str, job_label: str) -> float:
@@ -543,10 +547,9 @@ def isolated_job(work, out_dir: str, job_label: str) -> float:
     if code != 0:  # an interrupt (130, 143) or an error the job could not report: stop here too
         raise SystemExit(code)
     try:
-        value = json.loads(reply.decode())["value"]
-    except (ValueError, KeyError):
-        value = None
-    return float("nan") if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
+        return float(json.loads(reply.decode())["value"])  # json carries NaN and Infinity
+    except (ValueError, KeyError, TypeError):
+        return float("nan")
 
 
 def job_context() -> tuple[str, bool, str]:

@@ -170,10 +170,9 @@ def read_tumftm_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _load_file(path: Path, *, name: str, ds_m: float, default_width_m: float, kind: str | None = None) -> Track:
-    if path.is_dir():
-        raise TrackError(f"track file {path} is a folder; give a .geojson, .csv or .xodr file in it")
-    if not path.is_file():
-        raise TrackError(f"track file {path} does not exist")
+    problem = track_file_problem(path)
+    if problem:
+        raise TrackError(problem)
     suffix = (kind or path.suffix.lower().lstrip("."))
     if suffix in ("geojson", "json"):
         xy, props = read_geojson(path)
@@ -204,6 +203,16 @@ def _load_file(path: Path, *, name: str, ds_m: float, default_width_m: float, ki
 
 #: Named tracks whose TUMFTM file is an older layout than the official length: auto picks GeoJSON.
 TUMFTM_OUTDATED_LAYOUTS = ("yas_marina", "melbourne")
+
+
+def track_file_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be read as a track file (a folder, missing), or None."""
+    p = Path(path).expanduser()
+    if p.is_dir():
+        return f"track file {p} is a folder; give a .geojson, .csv or .xodr file in it"
+    if not p.is_file():
+        return f"track file {p} does not exist"
+    return None
 
 
 def load_track(
