@@ -7,28 +7,25 @@ independent learners in one process.
 Inputs are real transitions: a TrackEnv rollout (dynamic plant, tesla_model3) on a procedural
 circuit driven by a dithered Stanley + PID; the learners are built as ``controller=glc`` builds
 them (online learning rates 1e-3 GVM, 1e-5 GLC). Per-step latency at batch 1 on one thread,
-median and p90 over ``--steps`` steps after a warm-up, for:
+median and p90 over ``--steps`` steps after a warm-up, of ``OnlineGLCLearner`` + ``make_glc_policy``
+(what a B = 1 run does):
 
-- ``OnlineGLCLearner`` + ``make_glc_policy``: what a B = 1 run does (``OnlineLearningPolicy``); the
-  update runs on the fused engine (``OnlineGLCLearner.fast``), the policy call on the same engine
-  and the update reuses its forward;
-- the same compiled (opt-in, ``controllers.batched.compile_online_step``: inductor, C++; the same
-  maths to float rounding); the first step compiles, its time is printed below the table;
-- the same with ``fast = False``: the GVMLoss / GLCLoss (LossModule) path;
-- ``BatchedOnlineLearningPolicy`` with E = 1 (the B > 1 path at B = 1; its update reuses the
-  policy call's GLC forward).
+- eager (``compile=False``; where no C++ compiler is found this is what runs);
+- compiled (``compile=True``, ``controller=glc``'s default where a C++ compiler is found); the first
+  step compiles, its time is printed below the table (a second process reads torch.compile's disk
+  caches and starts faster).
 
 "inference" is the policy call, "GVM update" / "GLC update" the learner's own split of
 ``update`` (reading the batch counts to the GVM part), "online step" the wall time of inference +
-update. Throughput: one online step of B learners on B env rows in one process
-(``BatchedOnlineLearningPolicy``; ``--compiled-throughput``: also compiled) against B sequential
-single learners (each its policy call and its update), learner-steps/s and their ratio.
+update. The yardstick: one plain eager training step (forward, backward, Adam) of a 48-64-64-4 MLP
+at batch 1, timed in the same run. Throughput: one online step of B learners on B env rows in one
+process (``OnlineGLCLearner(num_learners=B)``, compiled where ``--compiled-throughput``) against B
+sequential single learners (each its policy call and its update), learner-steps/s and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import platform
 import sys
@@ -46,7 +43,6 @@ from envs.builders import make_perturbed_params  # noqa: E402
 from envs.plants import make_plant  # noqa: E402
 from envs.track_env import TrackEnv  # noqa: E402
 from glc_torchrl.controllers import compose, make_pid  # noqa: E402
-from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy, compile_online_step  # noqa: E402
 from glc_torchrl.controllers.glc import (  # noqa: E402
     GLC_IN_KEYS,
     GLC_VARIANTS,
@@ -77,17 +73,14 @@ def machine() -> str:
             f"{torch.get_num_threads()} torch thread(s), MKL {torch.backends.mkl.is_available()}")
 
 
-def make_learner(variant: str, seed: int = 0) -> OnlineGLCLearner:
+def make_learner(variant: str, seed: int = 0, E: int = 1, compile: bool = False) -> OnlineGLCLearner:
     v = GLC_VARIANTS[variant]
     torch.manual_seed(seed)
-    gkw = {"bias": bool(v["gvm_bias"])}
-    if "gvm_frame" in v:
-        gkw["frame"] = v["gvm_frame"]
-    kw = dict(glc_error=v["error"], desired=v["desired"], lookahead_steps=float(v["lookahead_steps"]),
-              rate_weight=float(v["rate_weight"]))
-    if "horizon_steps" in v:
-        kw["horizon_steps"] = int(v["horizon_steps"])
-    return OnlineGLCLearner(GraphVehicleModel(**gkw), GraphLateralController(), 0.1, lr_gvm=1e-3, lr_glc=1e-5, **kw)
+    return OnlineGLCLearner(GraphVehicleModel(bias=bool(v["gvm_bias"]), frame=v["gvm_frame"]),
+                            GraphLateralController(), 0.1, num_learners=E, lr_gvm=1e-3, lr_glc=1e-5,
+                            glc_error=v["error"], desired=v["desired"], lookahead_steps=float(v["lookahead_steps"]),
+                            rate_weight=float(v["rate_weight"]), horizon_steps=int(v["horizon_steps"]),
+                            compile=compile)
 
 
 def rollout(track, B: int, steps: int):
@@ -100,21 +93,12 @@ def rollout(track, B: int, steps: int):
 
 
 def _obs(ro, k: int):
-    keys = [k_ if isinstance(k_, str) else k_ for k_ in GLC_IN_KEYS]
-    return ro[:, k].select(*keys)
+    return ro[:, k].select(*GLC_IN_KEYS)
 
 
-def latency(learner: OnlineGLCLearner, ro, warmup: int, steps: int, mode: str) -> dict[str, np.ndarray]:
-    """Per-step times (ms) of ``mode``; for "compiled" also ``"compile"``: what compiling took."""
-    learner = copy.deepcopy(learner)
-    v = learner.glc_loss
-    if mode == "batched":
-        pol = BatchedOnlineLearningPolicy.from_learner(learner, 1)
-    else:
-        learner.fast = mode in ("fast", "compiled")
-        if mode == "compiled":
-            compile_online_step(learner)
-        pol = make_glc_policy(learner.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps)
+def step_times(learner: OnlineGLCLearner, ro, warmup: int, steps: int) -> dict[str, np.ndarray]:
+    """Per-step times (ms) of the policy call and the update on ``ro``'s rows (E = rows)."""
+    pol = make_glc_policy(learner)
     T = ro.shape[1]
     out = {k: [] for k in ("inference", "gvm", "glc", "total")}
     for i in range(warmup + steps):
@@ -123,47 +107,41 @@ def latency(learner: OnlineGLCLearner, ro, warmup: int, steps: int, mode: str) -
         t0 = time.perf_counter()
         pol(obs)
         t1 = time.perf_counter()
-        if mode == "batched":
-            pol.online_update(tr)
-            info = pol.updates[-1]
-        else:
-            info = learner.update(tr)
+        info = learner.update(tr)
         t2 = time.perf_counter()
         if i >= warmup:
             out["inference"].append(1e3 * (t1 - t0))
             out["gvm"].append(info["gvm_update_ms"])
             out["glc"].append(info["glc_update_ms"])
             out["total"].append(1e3 * (t2 - t0))
-    res = {k: np.asarray(x) for k, x in out.items()}
-    if mode == "compiled":
-        res["compile"] = learner._fast_state.compiled
-    return res
+    return {k: np.asarray(x) for k, x in out.items()}
 
 
-def batched_throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, compile: bool = False) -> float:
-    """Learner-steps/s of one ``BatchedOnlineLearningPolicy`` step of B learners (``compile``: the
-    compiled step; its first call compiles, inside the warm-up)."""
-    B, T = ro.shape[0], ro.shape[1]
-    pol = BatchedOnlineLearningPolicy.from_learner(learner, B, compile=compile)
+def mlp_yardstick_ms(steps: int = 300) -> float:
+    """Median ms of one eager training step (forward, backward, Adam) of a 48-64-64-4 MLP at batch 1."""
+    torch.manual_seed(0)
+    mlp = torch.nn.Sequential(torch.nn.Linear(48, 64), torch.nn.ReLU(), torch.nn.Linear(64, 64), torch.nn.ReLU(),
+                              torch.nn.Linear(64, 4))
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+    x, y = torch.randn(1, 48), torch.randn(1, 4)
     times = []
-    for i in range(warmup + steps):
-        k = i % T
-        obs, tr = _obs(ro, k).clone(), ro[:, k:k + 1]
+    for i in range(30 + steps):
         t0 = time.perf_counter()
-        pol(obs)
-        pol.online_update(tr)
-        if i >= warmup:
+        opt.zero_grad(set_to_none=True)
+        torch.nn.functional.mse_loss(mlp(x), y).backward()
+        opt.step()
+        if i >= 30:
             times.append(time.perf_counter() - t0)
-    return B / float(np.median(times))
+    return 1e3 * float(np.median(times))
 
 
-def throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, seq_steps: int) -> tuple[float, float]:
-    """(learner-steps/s batched, learner-steps/s sequential)."""
-    B, T = ro.shape[0], ro.shape[1]
-    batched = batched_throughput(learner, ro, warmup, steps)
-    v = learner.glc_loss
-    singles = [copy.deepcopy(learner) for _ in range(B)]
-    pols = [make_glc_policy(s.glc, 0.1, desired=v.desired, lookahead_steps=v.lookahead_steps) for s in singles]
+def throughput(variant: str, ro, warmup: int, steps: int, seq_steps: int, compile: bool) -> tuple[float, float]:
+    """(learner-steps/s of one learner of B, learner-steps/s of B sequential single learners)."""
+    B = ro.shape[0]
+    batched = step_times(make_learner(variant, E=B, compile=compile), ro, warmup, steps)["total"]
+    singles = [make_learner(variant) for _ in range(B)]
+    pols = [make_glc_policy(s) for s in singles]
+    T = ro.shape[1]
     times = []
     for i in range(1 + seq_steps):
         k = i % T
@@ -174,7 +152,7 @@ def throughput(learner: OnlineGLCLearner, ro, warmup: int, steps: int, seq_steps
             singles[e].update(tr[e:e + 1])
         if i >= 1:
             times.append(time.perf_counter() - t0)
-    return batched, B / float(np.median(times))
+    return B / (1e-3 * float(np.median(batched))), B / float(np.median(times))
 
 
 def main() -> None:
@@ -188,52 +166,51 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--track-seed", type=int, default=3)
     ap.add_argument("--compiled-throughput", action="store_true",
-                    help="also the B learners' step compiled (compiles graphs for E = --batch: a minute)")
-    ap.add_argument("--modes", nargs="+", default=["fast", "compiled", "batched", "reference"],
-                    choices=["fast", "compiled", "batched", "reference"])
+                    help="also the B learners' step compiled (compiles graphs for E = --batch: minutes)")
+    ap.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=["eager", "compiled"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     track = generate_procedural_track(args.track_seed)
     print(f"machine: {machine()}")
     print(f"variant {args.variant} ({GLC_VARIANTS[args.variant]}), procedural track seed {args.track_seed} "
           f"({track.length_m:.0f} m), dynamic plant, tesla_model3\n")
-    learner = make_learner(args.variant)
     ro1 = rollout(track, 1, 120)
-    names = {"fast": "OnlineGLCLearner + make_glc_policy (B = 1 runs)",
-             "compiled": "the same, compiled (`compile_online_step`)",
-             "reference": "the same, LossModule path (`fast = False`)",
-             "batched": "BatchedOnlineLearningPolicy, E = 1"}
+    names = {"eager": "OnlineGLCLearner + make_glc_policy, eager (`compile=False`)",
+             "compiled": "the same, compiled (`compile=True`; the default where a C++ compiler is found)"}
     print(f"Batch 1, one thread, {args.steps} steps after {args.warmup} warm-up (ms, median / p90):\n")
     print("| path | inference | GVM update | GLC update | online step |")
     print("|---|---|---|---|---|")
-    compiled = None
+    compile_s = None
     for mode in args.modes:
-        r = latency(learner, ro1, args.warmup, args.steps, mode)
-        compiled = r.get("compile", compiled)
+        learner = make_learner(args.variant, compile=mode == "compiled")
+        r = step_times(learner, ro1, args.warmup, args.steps)
+        if mode == "compiled":
+            compile_s = {k: c.compile_s for k, c in learner.compiled.items()}
+            failed = {k: c.failed for k, c in learner.compiled.items() if c.failed is not None}
+            if failed:
+                print(f"(compiling failed: {failed}; the row is the eager fallback)")
         cell = lambda x: f"{np.median(x):.3f} / {np.percentile(x, 90):.3f}"  # noqa: E731
         print(f"| {names[mode]} | {cell(r['inference'])} | {cell(r['gvm'])} | {cell(r['glc'])} | {cell(r['total'])} |")
+    print(f"| yardstick: eager training step of a 48-64-64-4 MLP, batch 1 | | | | {mlp_yardstick_ms():.3f} |")
     print(f"| paper (RTX 3070) | {PAPER_INFERENCE_MS:.0f} | {PAPER_TRAINING_MS:.0f} (training) | | "
           f"{PAPER_INFERENCE_MS + PAPER_TRAINING_MS:.0f} |")
-    if compiled is not None:
-        if compiled.failed is not None:
-            print(f"\ncompiled: compiling failed ({type(compiled.failed).__name__}), its row is the eager engine")
-        else:
-            cs = compiled.compile_s
-            print(f"\ncompiled: {sum(cs.values()):.1f} s compiling in the first step (inductor, C++ wrapper; "
-                  + ", ".join(f"{k} {x:.1f} s" for k, x in cs.items()) + "; less with inductor's disk cache warm)")
+    if compile_s is not None:
+        print(f"\ncompiled: {sum(v or 0.0 for v in compile_s.values()):.1f} s compiling in the first step ("
+              + ", ".join(f"{k} {v or 0.0:.1f} s" for k, v in compile_s.items()) + "; torch.compile's disk caches "
+              "make a second process faster)")
     if args.batch > 1:
         roB = rollout(track, args.batch, 60)
-        b, s = throughput(learner, roB, 5, args.batch_steps, args.seq_steps)
         print(f"\n{args.batch} independent learners, one online step each (inference + GVM + GLC update), "
               "one thread:\n")
         print("| path | learner-steps/s | ms per step of all learners |")
         print("|---|---|---|")
-        print(f"| BatchedOnlineGLCLearner, E = {args.batch} | {b:.0f} | {1e3 * args.batch / b:.2f} |")
+        b, s = throughput(args.variant, roB, 5, args.batch_steps, args.seq_steps, compile=False)
+        print(f"| OnlineGLCLearner(num_learners={args.batch}), eager | {b:.0f} | {1e3 * args.batch / b:.2f} |")
         if args.compiled_throughput:
-            c = batched_throughput(learner, roB, 5, args.batch_steps, compile=True)
-            print(f"| BatchedOnlineGLCLearner, E = {args.batch}, compiled | {c:.0f} | {1e3 * args.batch / c:.2f} |")
-        print(f"| {args.batch} sequential OnlineGLCLearner | {s:.0f} | {1e3 * args.batch / s:.2f} |")
-        print(f"| ratio | {b / s:.1f}x | |")
+            c, _ = throughput(args.variant, roB, 5, args.batch_steps, 0, compile=True)
+            print(f"| OnlineGLCLearner(num_learners={args.batch}), compiled | {c:.0f} | {1e3 * args.batch / c:.2f} |")
+        print(f"| {args.batch} sequential OnlineGLCLearner, eager | {s:.0f} | {1e3 * args.batch / s:.2f} |")
+        print(f"| ratio (eager) | {b / s:.1f}x | |")
 
 
 if __name__ == "__main__":

@@ -124,6 +124,9 @@ def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt
     key["params"] = {k: [round(float(x), 12) for x in v.reshape(-1).tolist()]
                      for k, v in sorted(nominal_params[:1].items()) if torch.is_tensor(v) and v.is_floating_point()}
     key["plant"], key["dt_s"] = str(plant_name), float(dt_s)
+    from glc_torchrl.learning import CHECKPOINT_FORMAT
+
+    key["format"] = CHECKPOINT_FORMAT
     digest = hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
     return cache_root() / "checkpoints" / f"glc_{cfg.variant}_{vehicle_name}_{plant_name}_{digest}.pt"
 
@@ -145,6 +148,7 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     import os
 
     from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, resolve_variant
+    from glc_torchrl.learning import compiler_available
     from glc_torchrl.models.gvm import GraphVehicleModel
 
     v = resolve_variant(cfg.variant, **{k: cfg[k] if isinstance(cfg, dict) else getattr(cfg, k)
@@ -159,7 +163,9 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
               horizon_steps=int(v["horizon_steps"]))
-    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc, **kw)
+    compile_step = compiler_available() if cfg.compile is None else bool(cfg.compile)
+    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc,
+                               compile=compile_step, **kw)
     ckpt = glc_checkpoint_path(cfg, nominal_params, plant_name, dt_s, vehicle_name)
     if ckpt is not None and ckpt.is_file():
         try:
@@ -187,31 +193,24 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
             torch.save({**learner.state_dict(), "pretrain": pretrain_stats}, tmp)
             os.replace(tmp, ckpt)
     # Online learning starts with fresh optimisers at the online rates (same for both sources).
-    learner.opt_gvm = torch.optim.Adam(gvm.parameters(), lr=float(cfg.lr_gvm))
-    learner.opt_glc = torch.optim.Adam(glc.parameters(), lr=float(cfg.lr_glc))
+    learner.reset_optimizer("gvm", float(cfg.lr_gvm))
+    learner.reset_optimizer("glc", float(cfg.lr_glc))
     info = {"checkpoint": None if ckpt is None else str(ckpt), "source": source, "pretrain": pretrain_stats}
     return learner, {"variant": cfg.variant, **v}, info
 
 
 def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None = None,
                       vehicle_name: str = "vehicle", **_) -> TensorDictModuleBase:
-    """GVM + GLC + online learner (``make_glc_learner``) as the lateral policy of the Collector."""
+    """GVM + GLC + online learner (``make_glc_learner``) as the lateral policy of the Collector; with
+    B envs, B independent learners, each from these weights, each on its own row."""
     from glc_torchrl.controllers.glc import make_glc_policy
     from glc_torchrl.controllers.online import OnlineLearningPolicy
 
     nominal = nominal_params if nominal_params is not None else env.default_params[:1]
     learner, v, info = make_glc_learner(cfg, env.plant, nominal, env.dt_s, vehicle_name=vehicle_name)
-    if env.batch_size[0] > 1:  # B envs: B independent learners, each from these weights, each on its own row
-        from glc_torchrl.controllers.batched import BatchedOnlineLearningPolicy
-
-        return BatchedOnlineLearningPolicy.from_learner(learner, int(env.batch_size[0]), online=bool(cfg.online),
-                                                        settings={**v, **info}, compile=bool(cfg.compile))
-    if cfg.compile:
-        from glc_torchrl.controllers.batched import compile_online_step
-
-        compile_online_step(learner, True)
-    policy = make_glc_policy(learner.glc, env.dt_s, desired=v["desired"], lookahead_steps=float(v["lookahead_steps"]))
-    return OnlineLearningPolicy(policy, learner, online=bool(cfg.online), settings={**v, **info})
+    if env.batch_size[0] > 1:
+        learner = learner.replicated(int(env.batch_size[0]))
+    return OnlineLearningPolicy(make_glc_policy(learner), learner, online=bool(cfg.online), settings={**v, **info})
 
 
 #: controller name -> factory(cfg_controller, env, **context) -> lateral TensorDictModule.

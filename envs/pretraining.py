@@ -25,7 +25,6 @@ circuits only (never an evaluation track), at the vehicle's nominal parameters.
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -68,31 +67,15 @@ def record_dither(plant: Plant, params: TensorDictBase, dt_s: float, steps: int,
 
 
 def fit_gvm(learner: OnlineGLCLearner, stream: TensorDictBase, steps: int, batch_size: int, seed: int = 0) -> float:
-    """``steps`` Adam steps of e_m on minibatches of ``batch_size`` transitions drawn (seeded) from
-    ``stream`` (full batch when it is smaller). Returns the final full-stream loss."""
+    """``steps`` Adam steps of e_m (the learner's GVM optimiser) on minibatches of ``batch_size``
+    transitions drawn (seeded) from ``stream`` (full batch when it is smaller). Returns the final
+    full-stream loss."""
     n = int(stream.shape[0])
     g = torch.Generator().manual_seed(int(seed))
     for _ in range(int(steps)):
         batch = stream if batch_size >= n else stream[torch.randint(n, (int(batch_size),), generator=g)]
-        loss = learner.gvm_loss(batch)["loss_gvm"]
-        learner.opt_gvm.zero_grad(set_to_none=True)
-        loss.backward()
-        learner.opt_gvm.step()
-    with torch.no_grad():
-        return float(learner.gvm_loss(stream)["loss_gvm"]) if n else None
-
-
-@contextmanager
-def _fresh_adam(learner: OnlineGLCLearner, which: str, lr: float):
-    """``learner.opt_<which>`` (gvm | glc) replaced by a fresh Adam at ``lr`` inside the block, the
-    learner's own optimiser (and its state) put back after it."""
-    attr = f"opt_{which}"
-    opt = getattr(learner, attr)
-    setattr(learner, attr, torch.optim.Adam(getattr(learner, which).parameters(), lr=float(lr)))
-    try:
-        yield
-    finally:
-        setattr(learner, attr, opt)
+        learner.train_step("gvm", batch)
+    return float(learner.evaluate("gvm", stream)["loss_gvm"][0]) if n else None
 
 
 def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
@@ -110,42 +93,41 @@ def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDic
         laps.append(record_dither(plant, params, dt_s, int(cfg.pretrain_finetune_dither_steps),
                                   track_seed=track_seed + 1, seed=seed + 1))
     laps_td = torch.cat(laps) if len(laps) > 1 else laps[0]
-    with _fresh_adam(learner, "gvm", cfg.pretrain_finetune_lr_gvm):
-        loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seed)
-    with torch.no_grad():
-        m = learner.gvm_loss(laps_td)
+    learner.reset_optimizer("gvm", float(cfg.pretrain_finetune_lr_gvm))
+    loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seed)
+    m = learner.evaluate("gvm", laps_td)
     return {"finetune_transitions": int(laps_td.shape[0]), "finetune_loss_gvm": loss,
-            "finetune_gvm_position_rmse_m": float(m["position_rmse_m"]),
-            "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"])}
+            "finetune_gvm_position_rmse_m": float(m["position_rmse_m"][0]),
+            "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"][0])}
 
 
 def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
                              track_seed: int, lr_glc: float, seed: int = 0) -> dict[str, float]:
-    """The GLC drives the GVM (``GVMPlant``) on procedural circuit ``track_seed`` for ``steps``
-    steps and learns online at ``lr_glc`` after every step (GVM frozen). Returns the resets (cars
-    that left the circuit), the laps completed and the max / RMS lateral error (m) of the drive."""
+    """The GLC drives the GVM (``GVMPlant``, learner 0's GVM as it is now) on procedural circuit
+    ``track_seed`` for ``steps`` steps and learns online after every step, a fresh Adam at
+    ``lr_glc`` (GVM frozen). Returns the resets (cars that left the circuit), the laps completed
+    and the max / RMS lateral error (m) of the drive."""
     if steps <= 0:
         return {"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}
     env = _env(track_seed, GVMPlant(learner.gvm), params, dt_s, seed, max_steps=int(steps) + 1)
-    policy = compose(make_glc_policy(learner.glc, dt_s, desired=learner.glc_loss.desired,
-                                     lookahead_steps=learner.glc_loss.lookahead_steps), make_pid(dt_s=dt_s))
+    policy = compose(make_glc_policy(learner), make_pid(dt_s=dt_s))
     train_gvm = learner.train_gvm
     learner.train_gvm = False
+    learner.reset_optimizer("glc", float(lr_glc))
     resets = laps = 0
     d_all: list[float] = []
     try:
-        with _fresh_adam(learner, "glc", lr_glc):
-            td = env.reset()
-            for _ in range(int(steps)):
-                td = policy(td)
-                td, nxt = env.step_and_maybe_reset(td)
-                learner.update(td)
-                d_all.append(float(td["next", "lateral_error_m"].abs().max()))
-                if bool(td["next", "done"].any()):
-                    done_lap = bool(td["next", "lap_completed"].any())
-                    laps += int(done_lap)
-                    resets += int(not done_lap)
-                td = nxt
+        td = env.reset()
+        for _ in range(int(steps)):
+            td = policy(td)
+            td, nxt = env.step_and_maybe_reset(td)
+            learner.update(td)
+            d_all.append(float(td["next", "lateral_error_m"].abs().max()))
+            if bool(td["next", "done"].any()):
+                done_lap = bool(td["next", "lap_completed"].any())
+                laps += int(done_lap)
+                resets += int(not done_lap)
+            td = nxt
     finally:
         learner.train_gvm = train_gvm
     d = np.asarray(d_all)
@@ -166,13 +148,16 @@ def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: Tenso
     dither = record_dither(plant, params, dt_s, int(cfg.pretrain_dither_steps), track_seed=track_seed, seed=seed)
     parts.append(dither)
     stream = torch.cat(parts) if len(parts) > 1 else parts[0]
+    learner.reset_optimizer("gvm", float(cfg.pretrain_lr_gvm))
     loss_gvm = fit_gvm(learner, stream, int(cfg.pretrain_gvm_steps), int(cfg.pretrain_gvm_batch), seed=seed)
-    with torch.no_grad():
-        m = learner.gvm_loss(stream)
+    m = learner.evaluate("gvm", stream)
     out = {"transitions": int(stream.shape[0]), "loss_gvm": loss_gvm,
-           "gvm_position_rmse_m": float(m["position_rmse_m"]), "prior_position_rmse_m": float(m["prior_position_rmse_m"])}
+           "gvm_position_rmse_m": float(m["position_rmse_m"][0]),
+           "prior_position_rmse_m": float(m["prior_position_rmse_m"][0])}
     out.update(finetune_gvm(learner, cfg, plant, params, dt_s, dither))
-    learner.pretrain(dither, glc_steps=int(cfg.pretrain_glc_steps))  # stage 2: warm start on the recorded states
+    learner.reset_optimizer("glc", float(cfg.pretrain_lr_glc))
+    for _ in range(int(cfg.pretrain_glc_steps)):  # stage 2: warm start on the recorded states
+        learner.train_step("glc", dither)
     cl = pretrain_glc_closed_loop(learner, params, dt_s, int(cfg.pretrain_closed_loop_steps),
                                   track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc), seed=seed)
     out.update({f"closed_loop_{k}": v for k, v in cl.items()})

@@ -160,9 +160,9 @@ class GLCConfig(ControllerConfig):
     lr_glc: float = in_range(1e-5, "[0, 1]")  # online; 1e-4 made the GLC unstable within a lap (max steer rate 9.6 rad/s)
     gvm_epsilon_m: float = in_range(0.0, "[0, 100]", "m")  # the paper's gate: update the GVM only when its one-step error exceeds it
     online: bool = True  # online learning while driving (the paper: always on)
-    # compile the online step (inductor, C++; about 0.9 ms instead of 4.5 on one core; ~100 s the first
-    # time, then cached): equal to the eager step to float rounding; falls back with a warning
-    compile: bool = False
+    # compile the online step (torch.compile, inductor's C++ backend): null = wherever a C++ compiler
+    # is found; equal to the eager step to float rounding; falls back to eager with a warning
+    compile: Optional[bool] = None
     seed: int = in_range(0, "[0, 4294967295]")  # network initialisation
     # auto: a per-vehicle file in $GLC_CACHE_DIR/checkpoints (made on first use, then loaded);
     # none: pre-train in memory every run; a path: load it if it exists, else pre-train and save it

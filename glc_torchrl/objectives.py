@@ -1,37 +1,47 @@
 """TorchRL LossModules of the paper's online learning (Sec. III-A e_m, Sec. III-B e_c, Sec. IV).
 
-Both read a transition TensorDict as a TorchRL Collector (or ``env.rollout``) produces it, any
-batch shape (flattened inside): the observation at step k at the root (``pose``, ``speed_m_s``,
-``wheels_sd_m``, ``heading_error_rad``, ``prev_steer_cmd_rad``, ``lateral_error_m``,
-``progress_s_m``, ``desired``, ``params``), the action of step k (``steer_cmd_rad``, ``throttle``,
-``brake``) and the observation at k+1 under ``"next"`` (``pose``, ``speed_m_s``).
+These are what runs: the online learner (``glc_torchrl.learning.OnlineGLCLearner``) calls them for
+each of its learners (``torch.func.functional_call`` + ``vmap`` over stacked weights), and
+differentiates them with autograd.
+
+Input: a transition TensorDict as a TorchRL Collector (or ``env.rollout``) produces it, any batch
+shape (flattened inside), or the same entries as a nested dict of ``[N, ...]`` tensors
+(``read_rows``): the observation at step k at the root (``pose``, ``speed_m_s``, ``wheels_sd_m``,
+``heading_error_rad``, ``prev_steer_cmd_rad``, ``lateral_error_m``, ``progress_s_m``, ``desired``,
+``ref_window``, ``params``), the action of step k (``steer_cmd_rad``, ``throttle``, ``brake``) and the
+observation at k+1 under ``"next"`` (``pose``, ``speed_m_s``). A TensorDict in gives a TensorDict out
+(batch size []); a dict in gives a dict out.
 
 Loss: SmoothL1 with beta = 1 (the paper's definition: 0.5 e^2 for |e| < 1, |e| - 0.5 otherwise),
 mean over the valid rows and the error components. Rows with a non-finite input or target are
-left out (a ``("collector", "mask")`` entry, when present, also masks padded steps).
+left out (``rows["mask"]``, from a ``("collector", "mask")`` entry when present, also masks padded
+steps): they are weighted 0 and their non-finite entries replaced before the networks, so the shapes stay
+fixed (one code path for ``vmap`` and ``torch.compile``) and a NaN never reaches a gradient.
+``num_valid`` counts the rows used; with none the loss is 0 and the statistics NaN.
 
 - ``GVMLoss``: e_m = X_{k+1} - X_hat_{k+1}, X = (x, y, theta, v), the heading component wrapped to
   (-pi, pi]. The GVM gets the COMMANDED steer (``steer_cmd_rad``, clipped to 1 rad as the env
   does): the env adds D1's ``params.steer_offset_rad`` after the policy, and the GVM must learn its
   effect; it never reads that key.
-- ``GLCLoss``: delta_k = GLC(G_c at k); X_hat_{k+1} = GVM(X_k, delta_k, measured throttle/brake);
-  e_c = Y_d - D X_hat_{k+1}, Y_d = ``desired[..., :2]`` (Algorithm 1's point, x, y): ``error="xy"``,
-  the paper's. ``error="lateral"`` (ours) keeps only the component of e_c along the path normal at
-  Y_d, ``n = (-sin psi_d, cos psi_d)``. Why: Algorithm 1's Y_d is the first waypoint past s, i.e.
+- ``GLCLoss``: delta_k = GLC(G_c at k) (``GraphLateralController.command``); X_hat_{k+H} = GVM
+  rollout from X_k with delta_k and the measured throttle/brake held (``horizon_steps`` H);
+  e_c = Y_d - D X_hat, Y_d = the desired point's (x, y): ``error="xy"``, the paper's.
+  ``error="lateral"`` (ours) keeps only the component of e_c along the path normal at Y_d,
+  ``n = (-sin psi_d, cos psi_d)``. Why: Algorithm 1's Y_d is the first waypoint past s, i.e.
   0 to v t_s ahead while the car travels about v t_s per step, so the car mostly OVERSHOOTS Y_d
   longitudinally; the one-step position depends on delta only through the slip angle beta
   (x_dot = v cos(theta + beta)), and the longitudinal part of e_c is reduced by steering HARD either
   way (cos beta < 1). On the stadium test that term drove the GLC into saturation and off the
-  track within 2 s (with and without pre-training); the lateral reading completed the lap (see
-  tests/test_glc.py). By default
-  (``block_gvm_grads=True``) the GVM runs with DETACHED parameters (``torch.func.functional_call``),
-  so the loss's gradient reaches G2O_c and MLP_c only, through the GVM's inputs (its actuator node
-  and the bicycle prior), and never leaves a ``.grad`` on a GVM parameter (the paper: the error is
-  backpropagated into G2O_c and MLP_c).
+  track within 2 s; the lateral reading completed the lap (tests/test_glc.py). ``rate_weight`` > 0
+  (ours) adds that weight times the SmoothL1 of the command's rate (rad/s) against the previous
+  command. The GVM runs with DETACHED parameters, so the loss's gradient reaches G2O_c and MLP_c
+  only, through the GVM's inputs (its actuator node and the bicycle prior), and never leaves a
+  ``.grad`` on a GVM parameter (the paper: the error is backpropagated into G2O_c and MLP_c).
 """
 from __future__ import annotations
 
 import math
+from typing import Any, Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -39,13 +49,63 @@ from torch import Tensor
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from glc_torchrl.models.graphs import (  # noqa: F401  (wrap_angle_t re-exported)
-    DESIRED_MODES, desired_from_td, glc_inputs_from_td, gvm_inputs_from_td, wrap_angle_t,
-)
-from glc_torchrl.models.bicycle import STEER_LIMIT_RAD  # noqa: F401  (re-exported)
-from glc_torchrl.models.gvm import GraphVehicleModel
+from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
+from glc_torchrl.models.graphs import DESIRED_MODES, gvm_inputs_from_td, wrap_angle_t
+from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 
-__all__ = ["GVMLoss", "GLCLoss", "smooth_l1", "state_from_td", "wrap_angle_t"]
+__all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td", "TRANSITION_KEYS"]
+
+#: e_c readings (``GLCLoss(error=...)``)
+GLC_ERRORS = ("xy", "lateral")
+
+#: observation entries the losses read at the root (and the GLC policy, ``OBSERVATION_KEYS``)
+OBSERVATION_KEYS = ("pose", "speed_m_s", "wheels_sd_m", "heading_error_rad", "prev_steer_cmd_rad",
+                    "lateral_error_m", "progress_s_m", "desired", "ref_window")
+ACTION_KEYS = ("steer_cmd_rad", "throttle", "brake")
+NEXT_KEYS = ("pose", "speed_m_s")
+#: vehicle parameters the losses read (``td["params", k]``): the bicycle prior's and the graphs'
+PARAM_KEYS = tuple(BICYCLE_PARAM_KEYS) + ("track_front_m", "track_rear_m")
+#: every entry of a transition the losses read (``read_rows``)
+TRANSITION_KEYS = (OBSERVATION_KEYS + ACTION_KEYS + tuple(("params", k) for k in PARAM_KEYS)
+                   + tuple(("next", k) for k in NEXT_KEYS))
+
+
+def read_rows(td: TensorDictBase, groups: int = 1, *, transitions: bool = True) -> dict[str, Any]:
+    """The entries the losses (``transitions=True``) or the GLC policy (False) read, as a nested
+    dict of plain tensors ``[groups, N, ...]`` (``N`` = the batch's rows / ``groups``; the batch is
+    flattened row-major, so with ``groups`` = its first dimension group g is ``td[g]``). Adds
+    ``"mask"`` [groups, N] bool: ``("collector", "mask")`` when present, else all True."""
+    nb = td.batch_dims
+    n = td.batch_size.numel()
+    if n % groups:
+        raise ValueError(f"a batch of {n} rows does not split into {groups} learners")
+    shape = (groups, n // groups)
+
+    def get(key):
+        t = td.get(key)
+        return t.reshape(*shape, *t.shape[nb:])
+
+    keys = OBSERVATION_KEYS + ACTION_KEYS if transitions else OBSERVATION_KEYS
+    rows: dict[str, Any] = {k: get(k) for k in keys}
+    rows["params"] = {k: get(("params", k)) for k in PARAM_KEYS}
+    if transitions:
+        rows["next"] = {k: get(("next", k)) for k in NEXT_KEYS}
+    mask = td.get(("collector", "mask"), None)
+    rows["mask"] = (torch.ones(shape, dtype=torch.bool, device=td.device) if mask is None
+                    else mask.reshape(shape).bool())
+    return rows
+
+
+def _as_rows(x) -> tuple[dict, bool]:
+    """(rows [N, ...], came from a TensorDict)."""
+    if isinstance(x, TensorDictBase):
+        return {k: v[0] if isinstance(v, Tensor) else {kk: vv[0] for kk, vv in v.items()}
+                for k, v in read_rows(x, 1).items()}, True
+    return x, False
+
+
+def _out(terms: dict[str, Tensor], as_td: bool):
+    return TensorDict(terms, batch_size=[]) if as_td else terms
 
 
 def smooth_l1(e: Tensor, beta: float = 1.0) -> Tensor:
@@ -53,33 +113,60 @@ def smooth_l1(e: Tensor, beta: float = 1.0) -> Tensor:
     return F.smooth_l1_loss(e, torch.zeros_like(e), beta=beta, reduction="mean")
 
 
-def state_from_td(td: TensorDictBase) -> Tensor:
+def _masked_smooth_l1(e: Tensor, w: Tensor, n: Tensor, beta: float) -> Tensor:
+    """SmoothL1 of ``e [N, C]`` averaged over the rows weighted ``w [N]`` (``n`` of them) and C."""
+    per = F.smooth_l1_loss(e, torch.zeros_like(e), beta=beta, reduction="none").sum(-1)
+    return (per * w).sum() / (n.clamp_min(1) * e.shape[-1])
+
+
+def _masked_rms(e: Tensor, w: Tensor, n: Tensor) -> Tensor:
+    """sqrt of the mean over the weighted rows of |e|^2 (float32); NaN without a row."""
+    ms = ((e * e).sum(-1) * w).sum() / n.clamp_min(1)
+    return torch.where(n > 0, ms.sqrt(), torch.full_like(ms, math.nan)).float()
+
+
+def _masked_mean(v: Tensor, w: Tensor, n: Tensor) -> Tensor:
+    """Mean of ``v [N]`` over the rows weighted ``w``; NaN without a row."""
+    m = (v * w).sum() / n.clamp_min(1)
+    return torch.where(n > 0, m, torch.full_like(m, math.nan))
+
+
+def state_from_td(td: Mapping) -> Tensor:
     """X = (x, y, theta, v) at CW: ``[*, 4]`` from ``pose`` and ``speed_m_s``."""
     return torch.cat([td["pose"], td["speed_m_s"].unsqueeze(-1)], dim=-1)
 
 
-def _flat(td: TensorDictBase) -> TensorDictBase:
-    return td.reshape(-1) if td.batch_dims != 1 else td
-
-
-def _valid(td: TensorDictBase, *tensors: Tensor) -> Tensor:
-    ok = torch.ones(td.batch_size[0], dtype=torch.bool, device=td.device)
+def _finite(*tensors: Tensor) -> Tensor:
+    """[N] True where every entry of each ``[N, ...]`` tensor is finite."""
+    ok = None
     for t in tensors:
-        ok = ok & torch.isfinite(t.reshape(t.shape[0], -1)).all(-1)
-    if ("collector", "mask") in td.keys(include_nested=True):
-        ok = ok & td["collector", "mask"].reshape(-1).bool()
+        f = torch.isfinite(t).reshape(t.shape[0], -1).all(-1)
+        ok = f if ok is None else ok & f
     return ok
 
 
-def _actions(td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
-    steer = td["steer_cmd_rad"].clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
-    throttle = td["throttle"].clamp(0.0, 1.0)
-    brake = td["brake"].clamp(0.0, 1.0)
-    return steer, throttle, brake
+def _sanitized(rows: Mapping, fill: float = 0.0) -> dict:
+    """The rows with every non-finite floating entry replaced by ``fill`` (vehicle parameters by 1):
+    a left-out row then computes finite numbers (weighted 0), so no NaN reaches a gradient."""
+    out = {}
+    for k, v in rows.items():
+        if isinstance(v, Mapping):
+            out[k] = _sanitized(v, 1.0 if k == "params" else fill)
+        elif v.is_floating_point():
+            out[k] = torch.where(torch.isfinite(v), v, torch.full((), fill, dtype=v.dtype))
+        else:
+            out[k] = v
+    return out
+
+
+def _actions(rows: Mapping) -> tuple[Tensor, Tensor, Tensor]:
+    steer = rows["steer_cmd_rad"]
+    return (steer.clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD), rows["throttle"].clamp(0.0, 1.0),
+            rows["brake"].clamp(0.0, 1.0))
 
 
 class GVMLoss(LossModule):
-    """e_m of Sec. III-A. ``forward(td) -> TensorDict(loss_gvm, position_rmse_m, ...)``.
+    """e_m of Sec. III-A. ``forward(rows) -> {loss_gvm, position_rmse_m, ...}``.
 
     Outputs (scalars): ``loss_gvm`` (differentiable), and, detached: ``position_rmse_m`` (one-step
     CW position error of the GVM, the paper's Table IV figure), ``prior_position_rmse_m`` (the bare
@@ -92,107 +179,102 @@ class GVMLoss(LossModule):
         self.t_s = float(t_s)
         self.beta = float(beta)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = _flat(tensordict)
-        steer, throttle, brake = _actions(td)
-        X = state_from_td(td)
-        X_next = state_from_td(td["next"])
-        ok = _valid(td, X, X_next, steer, throttle, brake, td["wheels_sd_m"])
-        if not bool(ok.all()):
-            td, steer, throttle, brake, X, X_next = td[ok], steer[ok], throttle[ok], brake[ok], X[ok], X_next[ok]
-        params = td["params"]
-        x, ea = gvm_inputs_from_td(td, steer, throttle, self.t_s, dtype=torch.float32)
-        X_hat, _ = self.gvm(x, ea, X, steer, throttle, brake, params, self.t_s)
+    def forward(self, tensordict):
+        rows, as_td = _as_rows(tensordict)
+        X, X_next = state_from_td(rows), state_from_td(rows["next"])
+        steer, throttle, brake = _actions(rows)
+        ok = rows["mask"] & _finite(X, X_next, steer, throttle, brake, rows["wheels_sd_m"],
+                                    rows["heading_error_rad"], rows["prev_steer_cmd_rad"],
+                                    *rows["params"].values())
+        rows = _sanitized(rows)
+        X, X_next = state_from_td(rows), state_from_td(rows["next"])
+        steer, throttle, brake = _actions(rows)
+        w, n = ok.to(X.dtype), ok.sum()
+        x, ea = gvm_inputs_from_td(rows, steer, throttle, self.t_s, dtype=torch.float32)
+        X_hat, _ = self.gvm(x, ea, X, steer, throttle, brake, rows["params"], self.t_s)
         e = X_next - X_hat
         e = torch.cat([e[..., :2], wrap_angle_t(e[..., 2:3]), e[..., 3:]], dim=-1)
-        n = e.shape[0]
-        loss = smooth_l1(e.to(torch.float32), self.beta) if n else X_hat.sum().float() * 0.0
-        with torch.no_grad():
-            prior = GraphVehicleModel.prior(X, steer, throttle, brake, params, self.t_s)
-            ep = X_next[..., :2] - prior[..., :2]
-            rmse = lambda v: torch.sqrt((v * v).sum(-1).mean()) if n else torch.tensor(math.nan)  # noqa: E731
-            out = TensorDict(
-                {
-                    "position_rmse_m": rmse(e[..., :2].detach()).float(),
-                    "prior_position_rmse_m": rmse(ep).float(),
-                    "heading_rmse_rad": rmse(e[..., 2:3].detach()).float(),
-                    "speed_rmse_m_s": rmse(e[..., 3:].detach()).float(),
-                    "num_valid": torch.tensor(n),
-                },
-                batch_size=[],
-            )
-        out.set("loss_gvm", loss)
-        return out
+        loss = _masked_smooth_l1(e.float(), w.float(), n, self.beta)
+        e = e.detach()
+        prior = GraphVehicleModel.prior(X, steer, throttle, brake, rows["params"], self.t_s)
+        return _out({
+            "loss_gvm": loss,
+            "position_rmse_m": _masked_rms(e[..., :2], w, n),
+            "prior_position_rmse_m": _masked_rms(X_next[..., :2] - prior[..., :2], w, n),
+            "heading_rmse_rad": _masked_rms(e[..., 2:3], w, n),
+            "speed_rmse_m_s": _masked_rms(e[..., 3:], w, n),
+            "num_valid": n,
+        }, as_td)
 
 
 class GLCLoss(LossModule):
-    """e_c of Sec. III-B. ``forward(td) -> TensorDict(loss_glc, position_error_m, steer_mean_rad)``.
+    """e_c of Sec. III-B. ``forward(rows) -> {loss_glc, position_error_m, steer_mean_rad, num_valid}``.
 
-    ``position_error_m``: mean |Y_d - D X_hat_{k+1}| (detached).
+    ``position_error_m``: mean |Y_d - D X_hat| over the valid rows (detached).
     """
 
-    def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0,
-                 block_gvm_grads: bool = True, error: str = "xy", desired: str = "algorithm1",
-                 lookahead_steps: float = 1.0, rate_weight: float = 0.0, horizon_steps: int = 1):
+    def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0, error: str = "xy",
+                 desired: str = "algorithm1", lookahead_steps: float = 1.0, rate_weight: float = 0.0,
+                 horizon_steps: int = 1):
         super().__init__()
-        if error not in ("xy", "lateral"):
-            raise ValueError(f"GLCLoss: error must be 'xy' or 'lateral', got {error!r}")
+        if error not in GLC_ERRORS:
+            raise ValueError(f"GLCLoss: error must be one of {GLC_ERRORS}, got {error!r}")
         if desired not in DESIRED_MODES:
             raise ValueError(f"GLCLoss: desired must be one of {DESIRED_MODES}, got {desired!r}")
         if not (math.isfinite(rate_weight) and rate_weight >= 0.0):
             raise ValueError(f"GLCLoss: rate_weight must be finite and >= 0, got {rate_weight!r}")
+        if int(horizon_steps) < 1:
+            raise ValueError(f"GLCLoss: horizon_steps must be >= 1, got {horizon_steps!r}")
         self.error = error
         self.desired = desired
         self.lookahead_steps = float(lookahead_steps)
         self.rate_weight = float(rate_weight)
-        if int(horizon_steps) < 1:
-            raise ValueError(f"GLCLoss: horizon_steps must be >= 1, got {horizon_steps!r}")
         self.horizon_steps = int(horizon_steps)
         self.glc = glc
         self.gvm = gvm
         self.t_s = float(t_s)
         self.beta = float(beta)
-        self.block_gvm_grads = bool(block_gvm_grads)
 
-    def _gvm(self, *args):
-        if not self.block_gvm_grads:
-            return self.gvm(*args)
-        detached = {k: v.detach() for k, v in self.gvm.named_parameters()}
-        return torch.func.functional_call(self.gvm, detached, args)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = _flat(tensordict)
-        _, throttle, brake = _actions(td)
-        X = state_from_td(td)
-        desired = desired_from_td(td, self.desired, self.t_s, self.lookahead_steps)
-        Y_d = desired[..., :2]
-        ok = _valid(td, X, desired, throttle, brake, td["wheels_sd_m"])
-        if not bool(ok.all()):
-            td, throttle, brake, X, desired = td[ok], throttle[ok], brake[ok], X[ok], desired[ok]
-            Y_d = desired[..., :2]
-        xc, eac = glc_inputs_from_td(td, self.t_s, spec=self.glc.spec, dtype=torch.float32, desired=desired)
-        delta = self.glc(xc, eac).to(X.dtype)  # [B], in [-1, 1]
-        x, ea = gvm_inputs_from_td(td, delta, throttle, self.t_s, dtype=torch.float32)
-        X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, td["params"], self.t_s, self.horizon_steps)
-        e = Y_d - X_hat[..., :2]
+    def position_error(self, desired: Tensor, X_hat: Tensor) -> Tensor:
+        """e_c [N, C] from Y_d [N, 6] and the GVM's prediction X_hat [N, 4] (override for another error)."""
+        e = desired[..., :2] - X_hat[..., :2]
         if self.error == "lateral":
             psi = desired[..., 2]
             e = (-torch.sin(psi) * e[..., 0] + torch.cos(psi) * e[..., 1]).unsqueeze(-1)
-        e = e.to(torch.float32)
-        n = e.shape[0]
-        loss = smooth_l1(e, self.beta) if n else delta.sum().float() * 0.0
-        if self.rate_weight > 0.0 and n:
-            # steering-rate term (ours): SmoothL1 of the command's rate (rad/s) against the last command
-            rate = ((delta - td["prev_steer_cmd_rad"].to(delta.dtype)) / self.t_s).to(torch.float32)
-            loss = loss + self.rate_weight * smooth_l1(rate.unsqueeze(-1), self.beta)
-        with torch.no_grad():
-            out = TensorDict(
-                {
-                    "position_error_m": e.norm(dim=-1).mean() if n else torch.tensor(math.nan),
-                    "steer_mean_rad": delta.detach().float().mean() if n else torch.tensor(math.nan),
-                    "num_valid": torch.tensor(n),
-                },
-                batch_size=[],
-            )
-        out.set("loss_glc", loss)
-        return out
+        return e
+
+    def _gvm(self, *args):
+        """The GVM with its parameters detached (a call with parameters that need no gradient, as
+        the online learner's, is already that)."""
+        params = dict(self.gvm.named_parameters())
+        if not any(p.requires_grad for p in params.values()):
+            return self.gvm(*args)
+        return torch.func.functional_call(self.gvm, {k: v.detach() for k, v in params.items()}, args)
+
+    def forward(self, tensordict):
+        rows, as_td = _as_rows(tensordict)
+        X = state_from_td(rows)
+        _, throttle, brake = _actions(rows)
+        ok = rows["mask"] & _finite(X, throttle, brake, rows["desired"], rows["ref_window"], rows["wheels_sd_m"],
+                                    rows["heading_error_rad"], rows["prev_steer_cmd_rad"], rows["lateral_error_m"],
+                                    rows["progress_s_m"], *rows["params"].values())
+        rows = _sanitized(rows)
+        X = state_from_td(rows)
+        _, throttle, brake = _actions(rows)
+        w, n = ok.to(X.dtype), ok.sum()
+        delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)
+        delta = delta32.to(X.dtype)
+        x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
+        X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, self.horizon_steps)
+        e = self.position_error(desired, X_hat).float()
+        wf = w.float()
+        loss = _masked_smooth_l1(e, wf, n, self.beta)
+        if self.rate_weight > 0.0:
+            rate = (delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s
+            loss = loss + self.rate_weight * _masked_smooth_l1(rate.unsqueeze(-1), wf, n, self.beta)
+        return _out({
+            "loss_glc": loss,
+            "position_error_m": _masked_mean(e.detach().norm(dim=-1), wf, n),
+            "steer_mean_rad": _masked_mean(delta32.detach(), wf, n),
+            "num_valid": n,
+        }, as_td)

@@ -301,7 +301,7 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
         "timing": {"policy_ms_p50": pol["p50"], "policy_ms_p99": pol["p99"], "wall_s": wall_s,
                    "steps_per_s": steps / wall_s if wall_s > 0 else None},
         "config": OmegaConf.to_container(cfg, resolve=True),
-        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+        "versions": {"python": platform.python_version(), "torch": torch.version.__version__,
                      "torchrl": _version("torchrl"), "tensordict": _version("tensordict")},
     }
 

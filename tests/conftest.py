@@ -25,6 +25,10 @@ def _private_cache(tmp_path_factory):
         os.environ["GLC_CACHE_DIR"] = old
 
 
+#: the GLC's online step eager in the tests (controller.compile=null -> auto, learning.compiler_available):
+#: compiling takes minutes; the tests that compile ask for it (tests/test_online_learner.py)
+os.environ.setdefault("GLC_COMPILE", "0")
+
 #: torch intra-op threads per test: 1 (small tensors on 2 shared cores: more threads only add
 #: contention, ARCHITECTURE.md); GLC_TEST_THREADS=n runs the tests on n threads (make test-portability)
 TEST_THREADS = int(os.environ.get("GLC_TEST_THREADS", "1"))

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: the test files with cross-path comparisons (and the one run test of rows against jobs)
 TEST_FILES = [
-    "tests/test_batched_glc.py",  # batched vs single learners, fused vs reference, E = 3 runs vs B = 1
+    "tests/test_online_learner.py",  # E learners vs single ones, a toy loss at E = 1 / 4, E = 3 runs vs B = 1
     "tests/test_g2o.py",  # ours vs PyG, vmap vs separate models, float32 vs float64
     "tests/test_gvm.py",
     "tests/test_glc.py",  # rollout vs iterate; checkpoint round trips stay exact under every setting

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from glc_torchrl.models.g2o import G2O, HeteroGraphSpec, edge_key, ensemble_forward, flatten_nodes, make_ensemble
+from glc_torchrl.models.g2o import G2O, HeteroGraphSpec, edge_key, flatten_nodes
 from glc_torchrl.models.graphs import GLC_SPEC, GVM_NODE_ORDER, GVM_SPEC, make_glc_spec
 from numerics import assert_close_across_paths
 
@@ -222,20 +222,22 @@ def test_vmap_ensemble_equals_separate_models(spec):
     def factory():
         return G2O(spec, 16, 2, 2, 8)
 
-    base, params, buffers = make_ensemble(factory, E)
+    models = [factory() for _ in range(E)]
+    params, _ = torch.func.stack_module_state(models)  # the learners' recipe: stacked weights + vmap
+    base = models[0]
+
+    def ensemble_forward(params, x, e, in_dims=None):
+        f = lambda p, xx, ee: torch.func.functional_call(base, p, (xx, ee))  # noqa: E731
+        return torch.func.vmap(f, in_dims=(0, in_dims, in_dims))(params, x, e)
+
     assert all(p.shape[0] == E for p in params.values())
-    models = []
-    for i in range(E):
-        mdl = factory()
-        mdl.load_state_dict({k: v[i].detach() for k, v in params.items()}, strict=True)
-        models.append(mdl)
     # the learners are different
     assert not torch.equal(params["layers.0.skip." + next(iter(spec.node_types)) + ".weight"][0],
                            params["layers.0.skip." + next(iter(spec.node_types)) + ".weight"][1])
 
     # shared inputs
     x, e = random_inputs(spec, B, dtype=torch.float32)
-    out = ensemble_forward(base, params, buffers, x, e)
+    out = ensemble_forward(params, x, e)
     for i, mdl in enumerate(models):
         ref = mdl(x, e)
         for t in ref:  # vmap (batched kernels) against one model: 2 layers
@@ -246,7 +248,7 @@ def test_vmap_ensemble_equals_separate_models(spec):
     xs, es = random_inputs(spec, E * B, dtype=torch.float32, seed=5)
     xs = {k: v.reshape(E, B, *v.shape[1:]) for k, v in xs.items()}
     es = {k: v.reshape(E, B, *v.shape[1:]) for k, v in es.items()}
-    out = ensemble_forward(base, params, buffers, xs, es, in_dims=0)
+    out = ensemble_forward(params, xs, es, in_dims=0)
     loss = sum((v ** 2).sum() for v in out.values())
     grads = torch.autograd.grad(loss, list(params.values()))
     for i, mdl in enumerate(models):

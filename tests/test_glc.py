@@ -1,4 +1,4 @@
-"""Graph-based Lateral Controller, GLCLoss and the online learner (glc_torchrl/controllers/glc.py)."""
+"""Graph-based Lateral Controller, GLCLoss and the online learner (models/glc.py, controllers/glc.py, learning/)."""
 import math
 
 import numpy as np
@@ -57,7 +57,7 @@ def test_glc_output_bounded_and_policy_dtype(stadium_track):
     x, ea = glc_inputs_from_td(ro.reshape(-1), 0.1, dtype=torch.float32)
     d = glc(x, ea)
     assert d.shape == (20,) and d.dtype == torch.float32 and d.abs().max() <= 1.0
-    policy = make_glc_policy(glc, 0.1)
+    policy = make_glc_policy(OnlineGLCLearner(GraphVehicleModel(), glc, 0.1))
     assert policy.out_keys == ["steer_cmd_rad"] and ("params", "wheelbase_m") in policy.in_keys
     td = policy(_env(stadium_track, batch=2).reset())
     assert td["steer_cmd_rad"].dtype == torch.float64 and td["steer_cmd_rad"].shape == (2,)
@@ -75,25 +75,29 @@ def test_glc_loss_grads_reach_glc_not_gvm(stadium_track, error):
     assert all(p.grad is None for p in gvm.parameters())
     g2o = sum(p.grad.abs().sum() for p in glc.g2o.parameters() if p.grad is not None)
     assert g2o > 0 and glc.mlp[0].weight.grad.abs().sum() > 0 and glc.mlp[-1].weight.grad.abs().sum() > 0
-    # unblocked: the same loss reaches the GVM too
-    GLCLoss(glc, gvm, 0.1, error=error, block_gvm_grads=False)(ro)["loss_glc"].backward()
-    assert gvm.mlp[-1].weight.grad.abs().sum() > 0
+    # the learner's GLC step leaves its GVM where the GVM step put it
+    learner = OnlineGLCLearner(gvm, glc, 0.1, train_gvm=False, glc_error=error)
+    w_gvm = learner.weights["gvm"].clone()
+    assert bool(learner.update(ro)["glc_updated"][0]) and torch.equal(learner.weights["gvm"], w_gvm)
 
 
 def test_learner_update_on_collector_batch(stadium_track):
-    ro = _stream(stadium_track, 5, batch=2)  # [B=2, T=5] with "next"
+    ro = _stream(stadium_track, 5, batch=2)  # [B=2, T=5] with "next": all rows to the one learner
     gvm, glc = _nets()
     learner = OnlineGLCLearner(gvm, glc, 0.1, gvm_epsilon=0.0)
-    before = [p.detach().clone() for p in glc.parameters()]
+    before = learner.weights["glc"].clone()
     info = learner.update(ro)
-    for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m", "gvm_update_ms", "glc_update_ms"):
-        assert math.isfinite(info[k]), k
-    assert info["gvm_updated"] and info["gvm_update_ms"] > 0 and info["glc_update_ms"] > 0
-    assert any(not torch.equal(a, b) for a, b in zip(before, glc.parameters()))
+    for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m"):
+        assert info[k].shape == (1,) and math.isfinite(float(info[k][0])), k
+    assert int(info["num_valid_gvm"][0]) == 10
+    assert bool(info["gvm_updated"][0]) and info["gvm_update_ms"] > 0 and info["glc_update_ms"] > 0
+    assert not torch.equal(before, learner.weights["glc"])
+    assert all(torch.equal(a, b) for a, b in zip(glc.parameters(), _nets()[1].parameters()))  # the template: untouched
     # the gate: a huge epsilon freezes the GVM
     gated = OnlineGLCLearner(*_nets(), 0.1, gvm_epsilon=1e3)
-    w0 = gated.gvm.mlp[-1].weight.detach().clone()
-    assert not gated.update(ro)["gvm_updated"] and torch.equal(w0, gated.gvm.mlp[-1].weight)
+    w0 = gated.weights["gvm"].clone()
+    assert not bool(gated.update(ro)["gvm_updated"][0]) and torch.equal(w0, gated.weights["gvm"])
+    assert int(gated.optimizers["gvm"].steps[0]) == 0 and int(gated.optimizers["glc"].steps[0]) == 1
 
 
 def test_checkpoint_round_trip_and_mismatch(stadium_track, tmp_path):
@@ -110,7 +114,7 @@ def test_checkpoint_round_trip_and_mismatch(stadium_track, tmp_path):
         assert torch.equal(a, b)
     x = learner.update(ro)
     y = other.update(ro)
-    assert x["loss_glc"] == y["loss_glc"] and x["loss_gvm"] == y["loss_gvm"]
+    assert torch.equal(x["loss_glc"], y["loss_glc"]) and torch.equal(x["loss_gvm"], y["loss_gvm"])
     torch.manual_seed(0)
     wrong = OnlineGLCLearner(GraphVehicleModel(out_dim=8, bias=True), GraphLateralController(), 0.1)
     with pytest.raises(ValueError, match=r"gvm\.bias.*gvm\.out_dim|gvm\.out_dim"):
@@ -124,18 +128,20 @@ def test_online_glc_keeps_the_car_on_a_stadium_lap(stadium_track):
     paper's x-y error fails here)."""
     stream = _stream(stadium_track, 600)
     gvm, glc = _nets()
-    learner = OnlineGLCLearner(gvm, glc, 0.1, lr_glc=1e-4, glc_error="lateral")
-    learner.opt_glc.param_groups[0]["lr"] = 1e-3
-    learner.pretrain(stream, gvm_steps=50, glc_steps=200)
-    learner.opt_glc.param_groups[0]["lr"] = 1e-4
+    learner = OnlineGLCLearner(gvm, glc, 0.1, lr_glc=1e-3, glc_error="lateral")
+    for _ in range(50):
+        learner.train_step("gvm", stream)
+    for _ in range(200):
+        learner.train_step("glc", stream)
+    learner.reset_optimizer("glc", 1e-4)
     env = _env(stadium_track, start_s_m=20.0)
-    policy = compose(make_glc_policy(glc, 0.1), make_pid())
+    policy = compose(make_glc_policy(learner), make_pid())
     td = env.reset()
     errs, reason = [], 0
     for _ in range(700):
         td = env.step(policy(td))
         info = learner.update(td)
-        assert math.isfinite(info["loss_glc"])
+        assert math.isfinite(float(info["loss_glc"][0]))
         errs.append(float(td["next", "lateral_error_m"][0]))
         if bool(td["next", "done"].any()):
             reason = int(td["next", "terminated_reason"][0])
@@ -159,7 +165,7 @@ def _glc_cfg(overrides):
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base=None):
         return compose(config_name="config", overrides=[
-            "controller=glc", "track=kyalami", "run.max_steps=40", "run.progress=false", "logger=results_only",
+            "controller=glc", "controller.compile=false", "track=kyalami", "run.max_steps=40", "run.progress=false", "logger=results_only",
             "controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
             "controller.pretrain_dither_steps=60", "controller.pretrain_finetune_dither_steps=30",
             "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10", *overrides])
@@ -209,7 +215,7 @@ def test_variants_resolve_and_unknowns_are_errors():
     with pytest.raises(ValueError, match="'gain' is not a variant setting"):
         resolve_variant("paper", gain=1.0)
     with pytest.raises(ValueError, match="desired"):
-        make_glc_policy(GraphLateralController(), 0.1, desired="far")
+        OnlineGLCLearner(GraphVehicleModel(), GraphLateralController(), 0.1, desired="far")
 
 
 def test_interpolate_window_is_exact_on_waypoints_and_linear_between():
@@ -307,7 +313,7 @@ def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
 
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     env = {**__import__("os").environ, "GLC_CACHE_DIR": str(tmp_path / "cache")}
-    fast = ["controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
+    fast = ["controller.compile=false", "controller.pretrain_steps=80", "controller.pretrain_gvm_steps=3", "controller.pretrain_glc_steps=5",
             "controller.pretrain_dither_steps=60", "controller.pretrain_finetune_dither_steps=30",
             "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=10"]
     out = subprocess.run([sys.executable, str(root / "launch" / "pretrain.py"), "vehicle=toyota_prius", *fast,

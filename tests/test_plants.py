@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,7 +12,6 @@ from envs.plants import PLANTS, make_plant
 from envs.plants import _common
 from numerics import assert_close_across_paths
 from glc_torchrl.models.bicycle import (
-    MATH_OPS,
     euler_step,
     kinematic_bicycle_derivative,
     kinematic_bicycle_rhs,
@@ -119,7 +119,8 @@ def test_bicycle_derivative_hand_computed():
     got = kinematic_bicycle_derivative(_t([[x, y, th, v]]), _t([d]), _t([T]), params)
     assert got[0].tolist() == pytest.approx(expected, rel=1e-12)
     got_f = kinematic_bicycle_rhs(x, y, th, v, d, T, 0.0, veh.wheelbase_m, veh.mass_kg, veh.drag_coef,
-                                  veh.frontal_area_m2, veh.max_brake_decel_m_s2, MATH_OPS)
+                                  veh.frontal_area_m2, veh.max_brake_decel_m_s2,
+                                  SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan))
     assert list(got_f) == pytest.approx(expected, rel=1e-12)
     assert throttle_to_accel(0.0) == pytest.approx(0.08)
     # integrators: exact on a linear ODE to their order

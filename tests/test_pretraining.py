@@ -76,11 +76,11 @@ def test_excitation_drive_adds_the_schedule_to_stanley_and_scales_the_speed(stad
 
 
 def test_gvm_plant_env_passes_specs_and_steps_as_the_gvm_predicts(stadium_track):
-    learner = _learner()
+    gvm = _learner().gvm
     with torch.no_grad():  # a non-trivial GVM (the zero-initialised last layer would make it the prior)
-        for p in learner.gvm.mlp[-1].parameters():
+        for p in gvm.mlp[-1].parameters():
             p.normal_(0.0, 0.01)
-    plant = GVMPlant(learner.gvm)
+    plant = GVMPlant(gvm)
     env = TrackEnv(stadium_track, build_reference(stadium_track), plant, _params(2), seed=0, start_s_m=20.0)
     check_env_specs(env, seed=0)
     td = env.reset()
@@ -89,7 +89,7 @@ def test_gvm_plant_env_passes_specs_and_steps_as_the_gvm_predicts(stadium_track)
     td.set("brake", torch.tensor([0.0, 0.1], dtype=torch.float64))
     out = env.step(td.clone())
     x, ea = gvm_inputs_from_td(td, td["steer_cmd_rad"], td["throttle"], DT, dtype=torch.float32)
-    X_hat, _ = learner.gvm(x, ea, state_from_td(td), td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"],
+    X_hat, _ = gvm(x, ea, state_from_td(td), td["steer_cmd_rad"], td["throttle"], td["brake"], td["params"],
                            DT)
     assert torch.allclose(state_from_td(out["next"]), X_hat, atol=1e-12)
     assert not torch.allclose(X_hat, GraphVehicleModel.prior(state_from_td(td), td["steer_cmd_rad"], td["throttle"],
@@ -107,7 +107,7 @@ def test_fit_gvm_lowers_its_loss_and_closed_loop_pretraining_moves_only_the_glc(
                         record_dither(plant, _params(), DT, 40, track_seed=1)])
     assert stream.shape == (100,)
     learner = _learner()
-    before = float(learner.gvm_loss(stream)["loss_gvm"])
+    before = float(learner.evaluate("gvm", stream)["loss_gvm"][0])
     after = fit_gvm(learner, stream, steps=20, batch_size=32)
     assert after < before
     gvm0 = copy.deepcopy(learner.gvm.state_dict())
@@ -127,7 +127,7 @@ def test_fit_gvm_lowers_its_loss_and_closed_loop_pretraining_moves_only_the_glc(
 
 def test_finetune_gvm_fits_the_laps_with_its_own_optimiser_and_records_them(stadium_track, monkeypatch):
     """Stage 1b: a fresh Adam at pretrain_finetune_lr_gvm on the dither lap plus a second dithered
-    drive (procedural circuit + 1); the learner's optimiser is left as it was; 0 steps: nothing."""
+    drive (procedural circuit + 1); 0 steps: nothing."""
     from types import SimpleNamespace
 
     import envs.pretraining as pre
@@ -139,15 +139,15 @@ def test_finetune_gvm_fits_the_laps_with_its_own_optimiser_and_records_them(stad
     cfg = SimpleNamespace(seed=0, pretrain_track_seed=1, pretrain_finetune_dither_steps=30,
                           pretrain_finetune_gvm_steps=15, pretrain_finetune_lr_gvm=1e-3, pretrain_gvm_batch=16)
     learner = _learner()
-    opt = learner.opt_gvm
     gvm0 = copy.deepcopy(learner.gvm.state_dict())
     out = pre.finetune_gvm(learner, cfg, plant, _params(), DT, dither)
     assert circuits[-1] == 2 and out["finetune_transitions"] == 70
-    assert learner.opt_gvm is opt and not opt.state  # its own optimiser; the learner's untouched
+    opt = learner.optimizers["gvm"]  # a fresh Adam at the fine-tune rate, stepped 15 times
+    assert opt.lr == 1e-3 and int(opt.steps[0]) == 15
     assert not all(torch.equal(gvm0[k], v) for k, v in learner.gvm.state_dict().items())
     assert np.isfinite(out["finetune_gvm_position_rmse_m"]) and np.isfinite(out["finetune_prior_position_rmse_m"])
-    assert out["finetune_loss_gvm"] < float(_learner().gvm_loss(torch.cat([dither, record_dither(
-        plant, _params(), DT, 30, track_seed=2, seed=1)]))["loss_gvm"])
+    assert out["finetune_loss_gvm"] < float(_learner().evaluate("gvm", torch.cat([dither, record_dither(
+        plant, _params(), DT, 30, track_seed=2, seed=1)]))["loss_gvm"][0])
     # same seed, same weights; zero steps: no change and no recording
     again = _learner()
     pre.finetune_gvm(again, cfg, plant, _params(), DT, dither)

@@ -22,7 +22,7 @@ lr_gvm: 1.0e-5         # online; 3e-4 / 1e-4 jitter the pre-trained GVM behind t
 lr_glc: 1.0e-5         # online rate; 1e-4 went unstable within a Kyalami lap
 gvm_epsilon_m: 0.0
 online: true
-compile: false         # compiled online step (inductor): ~0.9 ms instead of ~4.5 ms; ~100 s compile once (cached)
+compile: null          # compiled online step (torch.compile): null = wherever a C++ compiler is found; true | false
 seed: 0
 checkpoint: auto       # auto: per-vehicle file in $GLC_CACHE_DIR/checkpoints, made on first use | none | a path
 # pre-training (envs/pretraining.py) on procedural circuits pretrain_track_seed and +1

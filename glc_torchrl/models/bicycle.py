@@ -12,14 +12,13 @@ angle ``delta`` (rad), throttle ``T`` in [0, 1] and brake in [0, 1]:
     F_drag    = 0.5 zeta A_f rho_air v^2
 
 The body (``kinematic_bicycle_rhs``) is generic over a tiny ``ops`` namespace (``TORCH_OPS``,
-``MATH_OPS`` for python floats, ``casadi_ops()`` for CasADi symbols), so the kinematic plant, the GVM
+``casadi_ops()`` for CasADi symbols), so the kinematic plant, the GVM
 prior (torch, differentiable) and the MPC (CasADi) evaluate literally the same expression.
 Integrators (``euler_step``, ``rk4_step``) are separate from the dynamics. Neither clamps v >= 0:
 the plants do that after each (sub)step.
 """
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 from typing import Any, Callable, Mapping
 
@@ -29,7 +28,6 @@ __all__ = [
     "RHO_AIR_KG_M3",
     "STEER_LIMIT_RAD",
     "TORCH_OPS",
-    "MATH_OPS",
     "casadi_ops",
     "throttle_to_accel",
     "kinematic_bicycle_rhs",
@@ -46,8 +44,6 @@ STEER_LIMIT_RAD = 1.0
 
 #: torch tensors (batched, differentiable).
 TORCH_OPS = SimpleNamespace(sin=torch.sin, cos=torch.cos, tan=torch.tan, atan=torch.atan)
-#: python floats (fast for a single car).
-MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan)
 
 
 def casadi_ops() -> SimpleNamespace:

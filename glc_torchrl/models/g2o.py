@@ -39,24 +39,21 @@ distances) change the attention.
 (broadcast), edge order as in the spec. The adjacency is constant (index buffers + a dense
 destination x edge mask), so there is no scatter, no python loop over the batch and no
 data-dependent control flow; the module is pure (no in-place op on its inputs) and works under
-``torch.func.functional_call`` + ``torch.func.vmap``. ``make_ensemble`` / ``ensemble_forward``
-run E independent copies of the weights in one call (the recipe is in their docstrings).
+``torch.func.functional_call`` + ``torch.func.vmap`` (the online learners run E copies of the
+weights that way, ``glc_torchrl.learning``). Gradients come from autograd.
 
-**Fused computation.** ``G2O.forward`` runs every layer as a few large ops (``FusedG2OLayout``:
-the parameters gathered into per-layer blocks, one batched matmul over the node types, one
-gather for all attention logits, one masked softmax for all (edge type, destination)
-groups, one matmul for all messages) instead of one edge type at a time
-(``G2O.forward_reference`` / ``HeteroGATLayer.forward``, kept as the readable reference; equal to
-float rounding, tests/test_batched_glc.py). ``fused_layer_bwd`` is its backward by hand, used by
-the online learners (controllers/batched.py). Featured edge types of different widths use the
-reference path.
+**One computation for all edge types.** ``G2O.forward`` runs every layer as a few large ops
+(``FusedG2OLayout``: the parameters -- stored per edge type with PyG's names, ``_GATEdge`` --
+gathered into per-layer blocks, one batched matmul over the node types, one gather for all
+attention logits, one masked softmax for all (edge type, destination) groups, one matmul for all
+messages). It equals PyG's ``HeteroConv`` of ``GATConv`` to float rounding (tests/test_g2o.py).
+Featured edge types of different widths are padded to the widest with zero weights.
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, NamedTuple, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -70,14 +67,10 @@ __all__ = [
     "G2O",
     "flatten_nodes",
     "edge_key",
-    "make_ensemble",
-    "ensemble_forward",
     "FusedG2OLayout",
     "FusedLayer",
     "FusedConsts",
     "fused_layer",
-    "fused_layer_fwd",
-    "fused_layer_bwd",
 ]
 
 EdgeType = tuple[str, str, str]
@@ -182,70 +175,19 @@ class _GATEdge(nn.Module):
 
 
 class HeteroGATLayer(nn.Module):
-    """One G2O layer: ReLU(sum over edge types of GAT + per-node-type Linear skip)."""
+    """The parameters of one G2O layer: a GAT per edge type (``gat[edge_key]``, PyG's names) and a
+    per-node-type Linear skip (``skip[type]``); ``G2O.forward`` computes it (``fused_layer``)."""
 
     def __init__(self, spec: HeteroGraphSpec, in_dims: Mapping[str, int], out_dim: int, heads: int,
                  negative_slope: float = 0.2):
         super().__init__()
         if out_dim % heads != 0:
             raise ValueError(f"layer width {out_dim} is not a multiple of heads={heads}")
-        self.spec = spec
         self.heads, self.channels, self.out_dim = heads, out_dim // heads, out_dim
         self.negative_slope = negative_slope
-        self.edge_types: list[EdgeType] = list(spec.edge_types)
-        self._has_empty: dict[str, bool] = {}
-        self.gat = nn.ModuleDict()
-        for et in self.edge_types:
-            s, _, d = et
-            self.gat[edge_key(et)] = _GATEdge(in_dims[s], in_dims[d], heads, self.channels, spec.edge_dim(et))
-            idx = spec.edge_index(et)
-            nd = spec.num_nodes(d)
-            # dense [n_dst, n_edges] incidence: edge e ends in node i
-            mask = torch.zeros(nd, idx.shape[1], dtype=torch.bool)
-            mask[idx[1], torch.arange(idx.shape[1])] = True
-            self.register_buffer(f"src_{edge_key(et)}", idx[0].clone(), persistent=False)
-            self.register_buffer(f"dst_{edge_key(et)}", idx[1].clone(), persistent=False)
-            # additive mask: 0 on the edges into node i, a large negative number elsewhere (float
-            # buffer: it follows the module's dtype); a python flag (static) says whether some
-            # destination has no incoming edge (its softmax row is then zeroed)
-            neg = torch.where(mask, 0.0, _MASKED_LOGIT).unsqueeze(-1)  # [n_dst, n_e, 1]
-            self.register_buffer(f"neg_{edge_key(et)}", neg, persistent=False)
-            self.register_buffer(f"mask_{edge_key(et)}", mask.unsqueeze(-1).to(torch.get_default_dtype()),
-                                 persistent=False)
-            self._has_empty[edge_key(et)] = bool((~mask.any(dim=1)).any())
+        self.gat = nn.ModuleDict({edge_key(et): _GATEdge(in_dims[et[0]], in_dims[et[2]], heads, self.channels,
+                                                         spec.edge_dim(et)) for et in spec.edge_types})
         self.skip = nn.ModuleDict({t: nn.Linear(in_dims[t], out_dim) for t in spec.node_types})
-
-    def _gat(self, et: EdgeType, x_src: Tensor, x_dst: Tensor, e: Tensor | None) -> Tensor:
-        k = edge_key(et)
-        p: _GATEdge = self.gat[k]  # type: ignore[assignment]
-        src = getattr(self, f"src_{k}")
-        dst = getattr(self, f"dst_{k}")
-        H, C = self.heads, self.channels
-        xs = F.linear(x_src, p.lin_src.weight).unflatten(-1, (H, C))  # [..., n_src, H, C]
-        xd = F.linear(x_dst, p.lin_dst.weight).unflatten(-1, (H, C))  # [..., n_dst, H, C]
-        a_s = (xs * p.att_src).sum(-1)  # [..., n_src, H]
-        a_d = (xd * p.att_dst).sum(-1)  # [..., n_dst, H]
-        logit = a_s.index_select(-2, src) + a_d.index_select(-2, dst)  # [..., n_e, H]
-        if p.lin_edge is not None:
-            if e is None:
-                raise KeyError(f"edge type {et!r} needs edge features of dim {p.edge_dim}")
-            ee = F.linear(e, p.lin_edge.weight).unflatten(-1, (H, C))  # [(...,) n_e, H, C]
-            logit = logit + (ee * p.att_edge).sum(-1)
-        logit = F.leaky_relu(logit, self.negative_slope)
-        # softmax over the incoming edges of each destination, dense [..., n_dst, n_e, H]
-        alpha = torch.softmax(logit.unsqueeze(-3) + getattr(self, f"neg_{k}"), dim=-2)
-        if self._has_empty[k]:
-            alpha = alpha * getattr(self, f"mask_{k}")  # a row without edges -> 0 (PyG: bias only)
-        msg = xs.index_select(-3, src)  # [..., n_e, H, C]
-        out = (alpha.unsqueeze(-1) * msg.unsqueeze(-4)).sum(-3)  # [..., n_dst, H, C]
-        return out.flatten(-2) + p.bias
-
-    def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor]) -> dict[str, Tensor]:
-        out: dict[str, Tensor] = {t: self.skip[t](x[t]) for t in self.spec.node_types}
-        for et in self.edge_types:
-            s, _, d = et
-            out[d] = out[d] + self._gat(et, x[s], x[d], edge_attr.get(et))
-        return {t: torch.relu(v) for t, v in out.items()}
 
 
 class G2O(nn.Module):
@@ -275,26 +217,19 @@ class G2O(nn.Module):
             layers.append(HeteroGATLayer(spec, dims, width, heads, negative_slope))
             dims = {t: width for t in spec.node_types}
         self.layers = nn.ModuleList(layers)
-        try:
-            self._fused: FusedG2OLayout | None = FusedG2OLayout(self)
-        except NotImplementedError:
-            self._fused = None  # e.g. featured edge types of different widths: per-edge-type path
-        if self._fused is not None:
-            fz = self._fused
-            self._fz_refs = [(self.get_submodule(n.rpartition(".")[0]), n.rpartition(".")[2]) for n in fz.param_names]
-            self.register_buffer("_fz_pad", fz.pad_index.clone(), persistent=False)
-            for li, c in enumerate(fz.layers):
-                for k in FusedConsts._fields:
-                    v = getattr(c, k)
-                    v = v.to(torch.get_default_dtype()) if k in FusedConsts.FLOAT else v.clone()
-                    self.register_buffer(f"_fz_{k}{li}", v, persistent=False)
+        self._fused = fz = FusedG2OLayout(self)
+        self._fz_refs = [(self.get_submodule(n.rpartition(".")[0]), n.rpartition(".")[2]) for n in fz.param_names]
+        self.register_buffer("_fz_pad", fz.pad_index.clone(), persistent=False)
+        for li, c in enumerate(fz.layers):
+            for k in FusedConsts._fields:
+                v = getattr(c, k)
+                v = v.to(torch.get_default_dtype()) if k in FusedConsts.FLOAT else v.clone()
+                self.register_buffer(f"_fz_{k}{li}", v, persistent=False)
 
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor] | None = None
                 ) -> dict[str, Tensor]:
         edge_attr = {} if edge_attr is None else edge_attr
         fz = self._fused
-        if fz is None:
-            return self.forward_reference(x, edge_attr)
         t0, nt0, _ = fz.node_info[0]
         batch = x[t0].shape[:-2]
         R = math.prod(batch)
@@ -308,18 +243,9 @@ class G2O(nn.Module):
         Z = fz.run(blocks, X, Eall, consts)  # [1, R, T, n, M]
         return {t: Z[0, :, ti, :n].reshape(*batch, n, self.out_dim) for ti, (t, n, _) in enumerate(fz.node_info)}
 
-    def forward_reference(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor] | None = None
-                          ) -> dict[str, Tensor]:
-        """The same maths one edge type at a time (``HeteroGATLayer.forward``): the readable reference."""
-        edge_attr = {} if edge_attr is None else edge_attr
-        z: Mapping[str, Tensor] = x
-        for layer in self.layers:
-            z = layer(z, edge_attr)
-        return dict(z)
-
 
 # ----------------------------------------------------------------------------------------------
-# The fused computation (what G2O.forward runs; also the batched online learners' engine)
+# The fused computation (what G2O.forward runs)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -338,36 +264,27 @@ class FusedLayer:
     G: int  # (edge type, destination node) softmax groups
     D: int  # edge feature width (0: no featured edge type)
     slope: float
-    inc: Tensor  # [n_e, T*n*S]: 1 at (source node, its slot) and at (destination node, its slot)
     neg: Tensor  # [G, 1, n_e]: 0 on the edges of group g, _MASKED_LOGIT elsewhere
-    sg: Tensor  # [T*n, G]: 1 at the destination node of group g
     msg_idx: Tensor  # [n_e] (source node, source slot) in the [T*n*S] table
     edge_k: Tensor  # [n_e] index of the edge's type among the featured ones (0 if featureless)
     dst_idx: Tensor  # [n_e] (destination node, destination slot) in the [T*n*S] table
-    dst_mask: Tensor  # [T*n, n_e]: 1 at the edge's destination node (``sg`` per edge instead of per group)
-    group_node: Tensor  # [G] the destination node of group g (``sg``'s non-zero per column)
+    dst_mask: Tensor  # [T*n, n_e]: 1 at the edge's destination node
 
 
 class FusedConsts(NamedTuple):
-    """A layer's constant tensors in the dtype of the computation (``FusedG2OLayout.consts``).
+    """A layer's constant tensors (``FusedG2OLayout.consts``). The sum of an edge's source and
+    destination logits is two gathers (``msg_idx``, ``dst_idx``) of the per-slot logits, and the
+    softmax weights reach their destination node through ``dst_mask``: every edge belongs to one
+    (edge type, destination) group and every group to one node."""
 
-    ``inc`` and ``sg`` are 0/1 matrices; the forward uses the index form of ``inc @ a`` (two
-    non-zeros per row: ``a[msg_idx] + a[dst_idx]``) and of ``sg @ alpha`` (one non-zero per sum,
-    since every edge belongs to one group and every group to one node), which give exactly the
-    same numbers as the matmuls with a fraction of the work; the backward keeps ``inc.t() @ .``
-    (a sum over several edges per slot) as a matmul."""
-
-    inc: Tensor
     neg: Tensor
-    sg: Tensor
     msg_idx: Tensor
     edge_k: Tensor
     dst_idx: Tensor
     dst_mask: Tensor
-    group_node: Tensor
 
     #: the floating-point fields (the rest are indices)
-    FLOAT = ("inc", "neg", "sg", "dst_mask")
+    FLOAT = ("neg", "dst_mask")
 
 
 class FusedG2OLayout:
@@ -394,7 +311,7 @@ class FusedG2OLayout:
     equal to the per-edge-type computation up to float rounding (the edge term is
     ``e . (W_e^T a_e)`` instead of ``(W_e e) . a_e``; sums run in another order).
     ``param_names`` are the G2O's parameter names in ``named_parameters`` order (the flat vector).
-    Raises ``NotImplementedError`` for featured edge types of different widths.
+    Featured edge types of different widths are padded to the widest (their extra weights read 0).
     """
 
     def __init__(self, g2o: "G2O"):
@@ -417,10 +334,8 @@ class FusedG2OLayout:
         self.types, self.n = types, n
         self.node_info = [(t, spec.num_nodes(t), spec.feature_dim(t)) for t in types]
         feat = [et for et in ets if spec.edge_dim(et) > 0]
-        dims = {spec.edge_dim(et) for et in feat}
-        if len(dims) > 1:
-            raise NotImplementedError("featured edge types of different widths")
-        D = dims.pop() if dims else 0
+        # featured edge types of different widths: every one padded to the widest (zero weights)
+        D = max((spec.edge_dim(et) for et in feat), default=0)
         self.D = D
         self.edge_info = [(et, spec.num_edges(et), spec.edge_dim(et)) for et in ets]
         self.n_e = sum(spec.num_edges(et) for et in ets)
@@ -451,8 +366,10 @@ class FusedG2OLayout:
                         bias[ti, 1 + ki] = index_of(pre + f"gat.{edge_key(et)}.bias")
             blocks += [(f"W{li}", Wb.shape, Wb), (f"att{li}", att.shape, att), (f"bias{li}", bias.shape, bias)]
             if feat:
-                we = np.stack([index_of(pre + f"gat.{edge_key(et)}.lin_edge.weight").reshape(H, C, D)
-                               for et in feat])
+                we = np.full((len(feat), H, C, D), zero, dtype=np.int64)
+                for k, et in enumerate(feat):
+                    d_k = spec.edge_dim(et)
+                    we[k, ..., :d_k] = index_of(pre + f"gat.{edge_key(et)}.lin_edge.weight").reshape(H, C, d_k)
                 ae = np.stack([index_of(pre + f"gat.{edge_key(et)}.att_edge").reshape(H, C) for et in feat])
                 blocks += [(f"we{li}", we.shape, we), (f"ae{li}", ae.shape, ae)]
             slot_of = {(ti, role, et): si for ti in range(T) for si, (role, et) in enumerate(slots[ti])}
@@ -465,23 +382,17 @@ class FusedG2OLayout:
                     edge_group.append(groups.setdefault((et, d_t * n + i_d), len(groups)))
                     edge_k.append(feat.index(et) if et in feat else 0)
             n_e, G = len(pairs), len(groups)
-            inc = torch.zeros(n_e, T * n * S, dtype=torch.float64)
-            for e, (a, b) in enumerate(pairs):
-                inc[e, a] += 1.0
-                inc[e, b] += 1.0
             neg = torch.full((G, 1, n_e), _MASKED_LOGIT, dtype=torch.float64)
             for e, g in enumerate(edge_group):
                 neg[g, 0, e] = 0.0
             sg = torch.zeros(T * n, G, dtype=torch.float64)
-            group_node = torch.zeros(G, dtype=torch.long)
             for (_, node), g in groups.items():
                 sg[node, g] = 1.0
-                group_node[g] = node
             dst_mask = sg[:, edge_group].clone()  # [T*n, n_e]
             self.layers.append(FusedLayer(
                 T=T, n=n, F=Fm, W=W, H=H, C=C, S=S, n_e=n_e, G=G, D=D, slope=float(layer.negative_slope),
-                inc=inc, neg=neg, sg=sg, msg_idx=torch.tensor([a for a, _ in pairs]), edge_k=torch.tensor(edge_k),
-                dst_idx=torch.tensor([b for _, b in pairs]), dst_mask=dst_mask, group_node=group_node))
+                neg=neg, msg_idx=torch.tensor([a for a, _ in pairs]), edge_k=torch.tensor(edge_k),
+                dst_idx=torch.tensor([b for _, b in pairs]), dst_mask=dst_mask))
         self.block_names = [b[0] for b in blocks]
         self.block_shapes = [tuple(b[1]) for b in blocks]
         self.block_sizes = [int(np.prod(b[1])) for b in blocks]
@@ -521,8 +432,9 @@ class FusedG2OLayout:
                 if et not in edge_attr:
                     raise KeyError(f"edge type {et!r} needs edge features of dim {d}")
                 v = edge_attr[et]
+                v = v.expand(E * R, ne, d) if v.dim() == 2 else v.reshape(E * R, ne, d)
                 ref = v
-                parts.append(v.expand(E * R, ne, d) if v.dim() == 2 else v.reshape(E * R, ne, d))
+                parts.append(F.pad(v, (0, self.D - d)) if d < self.D else v)
             else:
                 parts.append(None)
         z = {ne: ref.new_zeros(E * R, ne, self.D) for _, ne, d in self.edge_info if d == 0}
@@ -537,40 +449,10 @@ class FusedG2OLayout:
                             blocks.get(f"we{li}"), blocks.get(f"ae{li}"), X, Eall)
         return X
 
-    def run_saved(self, blocks: Mapping[str, Tensor], X: Tensor, Eall: Tensor | None,
-                  consts: Sequence[tuple[Tensor, ...]]) -> tuple[Tensor, list]:
-        """``run`` keeping what ``backward`` needs (call under no_grad)."""
-        saved = []
-        for li, L in enumerate(self.layers):
-            X, sv = fused_layer_fwd(L, consts[li], blocks[f"W{li}"], blocks[f"att{li}"], blocks[f"bias{li}"],
-                                    blocks.get(f"we{li}"), blocks.get(f"ae{li}"), X, Eall)
-            saved.append(sv)
-        return X, saved
-
-    def backward(self, blocks: Mapping[str, Tensor], Eall: Tensor | None, consts: Sequence[tuple[Tensor, ...]],
-                 saved: list, dZ: Tensor, *, need_dX: bool = False, need_params: bool = True
-                 ) -> tuple[Tensor | None, dict[str, Tensor]]:
-        """By-hand backward of ``run_saved``: ``(dX or None, {block name: gradient})`` (the bias
-        blocks' gradient has one slot, broadcast over the slots)."""
-        grads: dict[str, Tensor] = {}
-        for li in reversed(range(len(self.layers))):
-            dZ, g = fused_layer_bwd(self.layers[li], consts[li], blocks[f"W{li}"], blocks.get(f"we{li}"),
-                                    blocks.get(f"ae{li}"), Eall, saved[li], dZ, need_dX=need_dX or li > 0,
-                                    need_params=need_params)
-            grads.update({f"{k}{li}": v for k, v in g.items()})
-        return dZ, grads
-
 
 def fused_layer(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: Tensor, bias: Tensor,
                 we: Tensor | None, ae: Tensor | None, X: Tensor, Eall: Tensor | None) -> Tensor:
     """One G2O layer on ``X [E, R, T, n, F]`` with blocks ``[E, ...]`` (``FusedG2OLayout``)."""
-    return fused_layer_fwd(L, consts, Wb, att, bias, we, ae, X, Eall)[0]
-
-
-def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: Tensor, bias: Tensor,
-                    we: Tensor | None, ae: Tensor | None, X: Tensor, Eall: Tensor | None
-                    ) -> tuple[Tensor, tuple]:
-    """``fused_layer`` and what ``fused_layer_bwd`` needs (the same ops, so the same numbers)."""
     neg, msg_idx, edge_k = consts.neg, consts.msg_idx, consts.edge_k
     E, R = X.shape[0], X.shape[1]
     T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
@@ -599,111 +481,9 @@ def fused_layer_fwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, att: 
     msgp = PS.index_select(2, msg_idx).view(E, R, L.n_e, H, C).permute(0, 1, 3, 2, 4)
     out = torch.matmul(anp, msgp)  # [E, R, H, T*n, C]
     out = out.permute(0, 1, 3, 2, 4).reshape(E, R, T, n, W)
-    Z = torch.relu(out + P[..., SH:] + bias.sum(2).view(E, 1, T, 1, W))
-    return Z, (X, PS7, att7, logit, alpha, anp, msgp, Z)
-
-
-def fused_layer_bwd(L: FusedLayer, consts: tuple[Tensor, ...], Wb: Tensor, we: Tensor | None, ae: Tensor | None,
-                    Eall: Tensor | None, saved: tuple, dZ: Tensor, *, need_dX: bool, need_params: bool = True
-                    ) -> tuple[Tensor | None, dict[str, Tensor]]:
-    """Backward of ``fused_layer_fwd`` by hand (no autograd graph): ``(dX, {W, att, bias, we, ae})``
-    for ``dZ``; ``need_params=False`` gives only dX."""
-    inc, msg_idx, edge_k = consts.inc, consts.msg_idx, consts.edge_k
-    X, PS7, att7, l1, alpha, anp, msgp, Z = saved
-    E, R = X.shape[0], X.shape[1]
-    T, n, S, H, C, W = L.T, L.n, L.S, L.H, L.C, L.W
-    HC, SH, N, n_e = H * C, S * H * C, L.T * L.n, L.n_e
-    dpre = torch.ops.aten.threshold_backward(dZ, Z, 0)  # ReLU (autograd's own kernels below)
-    dout = dpre.reshape(E, R, N, H, C).permute(0, 1, 3, 2, 4)  # [E, R, H, N, C]
-    d_an = torch.matmul(dout, msgp.transpose(-1, -2))  # [E, R, H, N, n_e]
-    d_msg = torch.matmul(anp.transpose(-1, -2), dout)  # [E, R, H, n_e, C]
-    d_alpha = d_an.index_select(3, consts.group_node).transpose(2, 3)  # sg.t() @ d_an: [E, R, G, H, n_e]
-    d_l2 = torch.ops.aten._softmax_backward_data(d_alpha, alpha, -1, alpha.dtype).sum(2)  # over the groups
-    d_l1 = torch.ops.aten.leaky_relu_backward(d_l2.transpose(-1, -2), l1, L.slope, False)
-    da = torch.matmul(inc.t(), d_l1).view(E, R, T, n, S, H, 1)
-    d_PS = (da * att7).reshape(E, R, T * n * S, HC)
-    d_PS = d_PS.index_add(2, msg_idx, d_msg.permute(0, 1, 3, 2, 4).reshape(E, R, n_e, HC))
-    dP = torch.cat([d_PS.view(E, R, T, n, SH), dpre], dim=-1)  # [E, R, T, n, COLS]
-    grads: dict[str, Tensor] = {}
-    if need_params:
-        if R == 1:
-            grads["W"] = torch.bmm(X.reshape(E * T, n, L.F).transpose(1, 2), dP.reshape(E * T, n, SH + W)
-                                   ).view(E, T, L.F, SH + W)
-        else:
-            grads["W"] = torch.einsum("ertnf,ertnc->etfc", X, dP)
-        grads["att"] = (da * PS7).sum((1, 3))  # [E, T, S, H, C]
-        grads["bias"] = dpre.sum((1, 3)).unsqueeze(2)  # [E, T, 1, W]: every bias slot's (the caller expands)
-        if we is not None:
-            if L.D == 1:
-                d_w = (d_l1 * Eall).sum(1).unsqueeze(-1)  # [E, n_e, H, 1]
-            else:
-                d_w = torch.einsum("erkh,erkd->ekhd", d_l1, Eall)
-            d_w = d_w.new_zeros(E, we.shape[1], H, L.D).index_add_(1, edge_k, d_w)  # [E, Ke, H, D]
-            grads["we"] = d_w.unsqueeze(-2) * ae.unsqueeze(-1)  # [E, Ke, H, C, D]
-            grads["ae"] = (d_w.unsqueeze(-2) * we).sum(-1)  # [E, Ke, H, C]
-    dX = None
-    if need_dX:
-        if R == 1:
-            dX = torch.bmm(dP.reshape(E * T, n, SH + W), Wb.reshape(E * T, L.F, SH + W).transpose(1, 2)
-                           ).view(E, 1, T, n, L.F)
-        else:
-            dX = torch.einsum("ertnc,etfc->ertnf", dP, Wb)
-    return dX, grads
+    return torch.relu(out + P[..., SH:] + bias.sum(2).view(E, 1, T, 1, W))
 
 
 def flatten_nodes(phi: Mapping[str, Tensor], order: Sequence[str]) -> Tensor:
     """The paper's ``(phi)^f``: ``[*batch, sum_t n_t * M]``, node types in ``order``, nodes in spec order."""
     return torch.cat([phi[t].flatten(-2) for t in order], dim=-1)
-
-
-# ----------------------------------------------------------------------------------------------
-# E independent learners in one call (torch.func)
-# ----------------------------------------------------------------------------------------------
-
-
-def make_ensemble(module_factory: Callable[[], nn.Module], E: int
-                  ) -> tuple[nn.Module, dict[str, Tensor], dict[str, Tensor]]:
-    """E independently initialised copies of ``module_factory()``, parameters stacked.
-
-    Returns ``(base, params, buffers)``: ``base`` is a stateless skeleton (parameters on the
-    ``meta`` device), ``params[name]`` is ``[E, *shape]`` (leaf tensors with ``requires_grad``;
-    hand ``params.values()`` to one optimiser -- the learners share no parameter, so their
-    gradients stay independent and element-wise optimisers such as Adam behave as E separate
-    ones), ``buffers`` are the (constant, identical) buffers of one copy, not stacked.
-
-    Recipe (what ``ensemble_forward`` does)::
-
-        params, _ = torch.func.stack_module_state(models)
-        f = lambda p, *a: torch.func.functional_call(base, (p, buffers), a)
-        out = torch.func.vmap(f, in_dims=(0, None, None))(params, x, edge_attr)
-    """
-    if E < 1:
-        raise ValueError("E must be >= 1")
-    models = [module_factory() for _ in range(E)]
-    params, _ = torch.func.stack_module_state(models)
-    buffers = {k: v.detach().clone() for k, v in models[0].named_buffers()}
-    base = copy.deepcopy(models[0]).to("meta")
-    return base, params, buffers
-
-
-def ensemble_forward(base: nn.Module, params: Mapping[str, Tensor], buffers: Mapping[str, Tensor], *args,
-                     in_dims: int | None | Sequence[int | None] = None, **kwargs):
-    """Run the E learners of ``make_ensemble`` in one vmapped call.
-
-    ``args`` are the module's forward arguments (pytrees: dicts of tensors are fine). ``in_dims``:
-    ``None`` (default) -- every learner sees the same inputs; ``0`` -- inputs carry a leading [E]
-    dimension (learner e sees ``args[...][e]``); or one entry per positional arg. ``kwargs`` are
-    passed unbatched. Outputs get a leading [E] dimension.
-    """
-    if in_dims is None or isinstance(in_dims, int):
-        arg_dims = tuple(in_dims for _ in args)
-    else:
-        arg_dims = tuple(in_dims)
-        if len(arg_dims) != len(args):
-            raise ValueError("in_dims needs one entry per positional argument")
-    bufs = dict(buffers)
-
-    def f(p, *a):
-        return torch.func.functional_call(base, (p, bufs), a, kwargs)
-
-    return torch.func.vmap(f, in_dims=(0, *arg_dims))(dict(params), *args)

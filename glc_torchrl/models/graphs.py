@@ -233,7 +233,7 @@ def glc_graph_inputs(wheels_sd_m: Tensor, speed_m_s: Tensor, heading_error_rad: 
 
 
 def _params(td: Mapping, key: str) -> Tensor:
-    return td["params", key]
+    return td["params"][key]  # a TensorDict or a nested dict of tensors (``objectives.read_rows``)
 
 
 def gvm_inputs_from_td(td: Mapping, steer_rad: Tensor, throttle: Tensor, t_s: float | Tensor, *,

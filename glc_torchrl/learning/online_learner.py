@@ -1,0 +1,359 @@
+"""E independent online learners of the paper's Sec. IV: GVM then GLC, one Adam step each per transition.
+
+One code path for any E >= 1 (``num_learners``). The weights of the E GVMs and the E GLCs are two
+``[E, P]`` tensors (``FlatLayout``); learner e's losses are the LossModules of
+``glc_torchrl.objectives`` called with its row of weights (``torch.func.functional_call``); the E
+learners are that call under ``torch.func.vmap``; gradients come from ``torch.func.grad``
+(autograd); the optimiser is ``torch.optim.Adam`` over the stacked weights (``StackedAdam``: E
+independent Adams, a learner that skips keeps its moments and step count).
+
+One online step (``update``) for the transitions of step k (learner e reads its own rows):
+
+1. GVM: e_m on the transition, its gradient, one Adam step of the learners whose batch has a valid
+   row and whose one-step position RMSE exceeds ``gvm_epsilon`` (the paper's gate, 0 = always);
+2. GLC: e_c through the just-updated GVM (its weights detached: the GLC step never moves the GVM),
+   its gradient, one Adam step of the learners with a valid row.
+
+``steer(rows)`` is the policy's forward (no gradient). With ``compile=True`` the three functions
+(steer, GVM gradient, GLC gradient) run through ``torch.compile``; where compiling fails (no C++
+compiler, an unsupported platform) they fall back to the same eager functions with one warning.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import time
+import warnings
+from typing import Any, Callable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+from torch.func import functional_call, grad, vmap
+
+from glc_torchrl.learning.stacked_adam import StackedAdam
+from glc_torchrl.learning.stacked_weights import FlatLayout
+from glc_torchrl.models.glc import GraphLateralController
+from glc_torchrl.models.gvm import GraphVehicleModel
+from glc_torchrl.objectives import GLCLoss, GVMLoss, read_rows
+
+__all__ = ["OnlineGLCLearner", "NETS", "CHECKPOINT_FORMAT", "compiler_available"]
+
+#: version of ``state_dict``'s layout (part of the automatic checkpoint name, envs/builders.py)
+CHECKPOINT_FORMAT = 2
+
+
+def compiler_available() -> bool:
+    """Whether ``controller.compile=null`` (auto) compiles: ``GLC_COMPILE=0`` / ``1`` says so (the
+    test suite sets 0), else whether ``torch.compile``'s CPU backend can build here, a C++
+    compiler on PATH (``$CXX``, ``g++``, ``c++`` or ``clang++``)."""
+    forced = os.environ.get("GLC_COMPILE", "").strip()
+    if forced in ("0", "1"):
+        return forced == "1"
+    names = [os.environ.get("CXX", ""), "g++", "c++", "clang++"]
+    return any(n and shutil.which(n) for n in names)
+
+#: the two networks of a learner
+NETS = ("gvm", "glc")
+
+
+def _detached(out: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {k: v.detach() for k, v in out.items()}
+
+
+class _Steer(nn.Module):
+    """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward."""
+
+    def __init__(self, glc: GraphLateralController, t_s: float, desired: str, lookahead_steps: float):
+        super().__init__()
+        self.glc = glc
+        self.t_s, self.desired, self.lookahead_steps = t_s, desired, lookahead_steps
+
+    def forward(self, rows: Mapping) -> Tensor:
+        return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)[0]
+
+
+class _MaybeCompiled:
+    """``fn`` through ``torch.compile``; after a failure to compile, ``eager`` (the same maths, warned once)."""
+
+    def __init__(self, fn: Callable, eager: Callable, name: str):
+        self.fn, self.name = eager, name
+        self.compiled = torch.compile(fn, dynamic=False)
+        self.failed: BaseException | None = None
+        self.compile_s: float | None = None
+
+    def __call__(self, *args):
+        if self.failed is not None:
+            return self.fn(*args)
+        first = self.compile_s is None
+        t0 = time.perf_counter()
+        try:
+            out = self.compiled(*args)
+        except Exception as e:  # noqa: BLE001 -- any compiler failure: the eager function is the same maths
+            self.failed = e
+            warnings.warn(f"glc: compiling the {self.name} failed ({type(e).__name__}: {str(e)[:200]}); "
+                          "running it eagerly", RuntimeWarning, stacklevel=2)
+            return self.fn(*args)
+        if first:
+            self.compile_s = time.perf_counter() - t0
+        return out
+
+
+class OnlineGLCLearner:
+    """E GVM + GLC pairs that learn online; ``update(batch)`` = one GVM step then one GLC step each.
+
+    Args:
+        gvm, glc: the networks every learner starts from (copied; not modified afterwards).
+        t_s: sampling period (s).
+        num_learners: E. Learner e learns from group e of a batch (``read_rows``: the batch's first
+            dimension is the learners' when E > 1; with E = 1 every row is the learner's).
+        lr_gvm, lr_glc: Adam learning rates.
+        gvm_epsilon: the paper's gate: a learner's GVM is stepped only when its batch's one-step
+            position RMSE (m) exceeds it (0 = always, the paper's runs); a float or E floats.
+        train_gvm, train_glc: False freezes that network (losses are still computed and returned).
+        glc_error, desired, lookahead_steps, rate_weight, horizon_steps: ``GLCLoss``'s.
+        glc_loss: the GLC's LossModule class (a subclass of ``GLCLoss`` for another error, e.g.
+            one overriding ``position_error``).
+        compile: run the online step and the policy forward through ``torch.compile``.
+    """
+
+    def __init__(self, gvm: GraphVehicleModel, glc: GraphLateralController, t_s: float = 0.1, *,
+                 num_learners: int = 1, lr_gvm: float = 1e-3, lr_glc: float = 1e-3,
+                 gvm_epsilon: float | Sequence[float] = 0.0, train_gvm: bool = True, train_glc: bool = True,
+                 glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
+                 rate_weight: float = 0.0, horizon_steps: int = 1, glc_loss: type[GLCLoss] = GLCLoss,
+                 compile: bool = False):
+        if int(num_learners) < 1:
+            raise ValueError(f"num_learners must be >= 1, got {num_learners!r}")
+        self.E = int(num_learners)
+        self.t_s = float(t_s)
+        self.settings = dict(glc_error=glc_error, desired=desired, lookahead_steps=float(lookahead_steps),
+                             rate_weight=float(rate_weight), horizon_steps=int(horizon_steps))
+        gvm, glc = copy.deepcopy(gvm), copy.deepcopy(glc)
+        self.gvm_loss = GVMLoss(gvm, t_s)
+        self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error, desired=desired, lookahead_steps=lookahead_steps,
+                                rate_weight=rate_weight, horizon_steps=horizon_steps)
+        self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps))
+        self._nets = {"gvm": gvm, "glc": glc}
+        self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
+        #: the learners' weights, [E, P] per network (the truth; the modules are skeletons)
+        self.weights = {k: self.layout[k].flatten(m).unsqueeze(0).repeat(self.E, 1) for k, m in self._nets.items()}
+        self.optimizers = {"gvm": StackedAdam(self.weights["gvm"], lr_gvm),
+                           "glc": StackedAdam(self.weights["glc"], lr_glc)}
+        eps = torch.as_tensor(gvm_epsilon, dtype=torch.float64).reshape(-1)
+        if eps.numel() not in (1, self.E):
+            raise ValueError(f"gvm_epsilon: need 1 or {self.E} values, got {eps.numel()}")
+        self.gvm_epsilon = eps.expand(self.E).clone()
+        self.train_gvm, self.train_glc = bool(train_gvm), bool(train_glc)
+        self.num_updates = 0
+        self.num_gvm_steps = torch.zeros(self.E, dtype=torch.int64)
+        self._fns: dict[str, Callable] = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
+        self.compiled: dict[str, _MaybeCompiled] = {}
+        if compile:
+            self.compile()
+
+    # ------------------------------------------------------------------ one learner's maths
+    def _named(self, net: str, w: Tensor) -> dict[str, Tensor]:
+        return self.layout[net].unflatten(w, prefix=f"{net}.")
+
+    def _gvm_terms(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        out = functional_call(self.gvm_loss, self._named("gvm", w_gvm), (rows,), tie_weights=False)
+        return out["loss_gvm"], out
+
+    def _glc_terms(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        out = functional_call(self.glc_loss, {**self._named("glc", w_glc), **self._named("gvm", w_gvm)}, (rows,),
+                              tie_weights=False)
+        return out["loss_glc"], out
+
+    # ------------------------------------------------------------------ E learners (vmap)
+    # The E learners' losses are one vmapped call; their gradients come from autograd: eagerly a
+    # backward pass through the vmapped forward (an ordinary autograd graph on the [E, ...] tensors,
+    # the fastest eager form), compiled ``vmap(grad(.))`` (one graph, forward and backward, without
+    # the autograd engine at run time). Learners share no weight, so the gradient of the summed
+    # losses is each learner's own.
+    def _gvm_grads(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        w = w_gvm.detach().requires_grad_()
+        loss, out = vmap(self._gvm_terms)(w, rows)
+        return torch.autograd.grad(loss.sum(), w)[0], _detached(out)
+
+    def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        w = w_glc.detach().requires_grad_()
+        loss, out = vmap(self._glc_terms)(w, w_gvm, rows)
+        return torch.autograd.grad(loss.sum(), w)[0], _detached(out)
+
+    def _gvm_grads_in_graph(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        return vmap(grad(self._gvm_terms, has_aux=True))(w_gvm, rows)
+
+    def _glc_grads_in_graph(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        return vmap(grad(self._glc_terms, has_aux=True))(w_glc, w_gvm, rows)
+
+    def _steer_all(self, w_glc: Tensor, rows: Mapping) -> Tensor:
+        def one(w, r):
+            return functional_call(self._steer_module, self._named("glc", w), (r,))
+
+        return vmap(one)(w_glc, rows)
+
+    def compile(self, enabled: bool = True) -> None:
+        """Run ``steer`` and ``update`` through ``torch.compile`` (``enabled=False``: eagerly)."""
+        if not enabled:
+            self.compiled = {}
+            self._fns = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
+            return
+        self.compiled = {"steer": _MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
+                         "gvm": _MaybeCompiled(self._gvm_grads_in_graph, self._gvm_grads, "GVM update"),
+                         "glc": _MaybeCompiled(self._glc_grads_in_graph, self._glc_grads, "GLC update")}
+        self._fns = dict(self.compiled)
+
+    # ------------------------------------------------------------------ the public steps
+    def steer(self, td: TensorDictBase) -> Tensor:
+        """delta (float32, rad) of every row of an observation batch, shaped as the batch; no gradient."""
+        rows = read_rows(td, self.E, transitions=False)
+        with torch.no_grad():
+            delta = self._fns["steer"](self.weights["glc"], rows)
+        return delta.reshape(td.batch_size)
+
+    def _rows(self, batch: TensorDictBase, row_mask: Tensor | None) -> dict:
+        rows = read_rows(batch, self.E)
+        if row_mask is not None:
+            rows["mask"] = rows["mask"] & row_mask.reshape(self.E, 1).to(torch.bool)
+        return rows
+
+    def update(self, batch: TensorDictBase, row_mask: Tensor | None = None) -> dict[str, Any]:
+        """One online step of every learner on its rows of the transition ``batch``.
+
+        ``row_mask`` [E] bool: learners to leave out (e.g. envs whose episode ended). Returns
+        per-learner tensors [E] (``loss_gvm``, ``loss_glc``, ``gvm_position_rmse_m``,
+        ``prior_position_rmse_m``, ``glc_position_error_m``, ``gvm_updated``, ``glc_updated``) and
+        the wall times of the GVM and the GLC part in ms (floats, reading the batch counted to the GVM).
+        """
+        t0 = time.perf_counter()
+        rows = self._rows(batch, row_mask)
+        g, out_m = self._fns["gvm"](self.weights["gvm"], rows)
+        rmse = out_m["position_rmse_m"].double()
+        stepped_m = (out_m["num_valid"] > 0) & (rmse > self.gvm_epsilon) & self.train_gvm
+        self.optimizers["gvm"].step(g, stepped_m)
+        t1 = time.perf_counter()
+        g, out_c = self._fns["glc"](self.weights["glc"], self.weights["gvm"], rows)
+        stepped_c = (out_c["num_valid"] > 0) & self.train_glc
+        self.optimizers["glc"].step(g, stepped_c)
+        t2 = time.perf_counter()
+        self.num_updates += 1
+        self.num_gvm_steps += stepped_m.to(torch.int64)
+        return {"loss_gvm": out_m["loss_gvm"].detach(), "loss_glc": out_c["loss_glc"].detach(),
+                "gvm_position_rmse_m": out_m["position_rmse_m"], "prior_position_rmse_m": out_m["prior_position_rmse_m"],
+                "glc_position_error_m": out_c["position_error_m"], "gvm_updated": stepped_m, "glc_updated": stepped_c,
+                "num_valid_gvm": out_m["num_valid"], "num_valid_glc": out_c["num_valid"],
+                "gvm_update_ms": 1e3 * (t1 - t0), "glc_update_ms": 1e3 * (t2 - t1)}
+
+    def train_step(self, net: str, batch: TensorDictBase) -> dict[str, Tensor]:
+        """One Adam step of ``net`` ("gvm" or "glc") on ``batch`` (eager; pre-training's minibatches)."""
+        rows = self._rows(batch, None)
+        if net == "gvm":
+            g, out = self._gvm_grads(self.weights["gvm"], rows)
+        elif net == "glc":
+            g, out = self._glc_grads(self.weights["glc"], self.weights["gvm"], rows)
+        else:
+            raise ValueError(f"unknown network {net!r}; networks: {', '.join(NETS)}")
+        self.optimizers[net].step(g, out["num_valid"] > 0)
+        return out
+
+    def evaluate(self, net: str, batch: TensorDictBase) -> dict[str, Tensor]:
+        """The loss terms of ``net`` on ``batch`` per learner ([E] each), without a step or gradient."""
+        rows = self._rows(batch, None)
+        with torch.no_grad():
+            if net == "gvm":
+                return vmap(lambda w, r: self._gvm_terms(w, r)[1])(self.weights["gvm"], rows)
+            if net == "glc":
+                return vmap(lambda wc, wm, r: self._glc_terms(wc, wm, r)[1])(self.weights["glc"], self.weights["gvm"],
+                                                                             rows)
+        raise ValueError(f"unknown network {net!r}; networks: {', '.join(NETS)}")
+
+    def reset_optimizer(self, net: str, lr: float) -> None:
+        """A fresh Adam at ``lr`` for ``net`` (moments and step counts zero)."""
+        self.optimizers[net] = StackedAdam(self.weights[net], lr)
+
+    # ------------------------------------------------------------------ the networks as modules
+    def network(self, net: str, e: int = 0) -> nn.Module:
+        """Learner e's ``net`` as a module of its own (a copy: changing it changes no learner)."""
+        return self.layout[net].load(copy.deepcopy(self._nets[net]), self.weights[net][e])
+
+    @property
+    def gvm(self) -> GraphVehicleModel:
+        """Learner 0's GVM (a copy, ``network``)."""
+        return self.network("gvm", 0)
+
+    @property
+    def glc(self) -> GraphLateralController:
+        """Learner 0's GLC (a copy, ``network``)."""
+        return self.network("glc", 0)
+
+    def set_network(self, net: str, module: nn.Module, e: int | None = None) -> None:
+        """Learner e's (None: every learner's) ``net`` weights from ``module``."""
+        flat = self.layout[net].flatten(module)
+        with torch.no_grad():
+            if e is None:
+                self.weights[net].copy_(flat.expand_as(self.weights[net]))
+            else:
+                self.weights[net][e] = flat
+
+    def replicated(self, num_learners: int, compile: bool | None = None) -> "OnlineGLCLearner":
+        """A learner of ``num_learners`` copies of learner 0: its weights, optimiser state and settings."""
+        new = OnlineGLCLearner(self.gvm, self.glc, self.t_s, num_learners=num_learners,
+                               gvm_epsilon=float(self.gvm_epsilon[0]), train_gvm=self.train_gvm,
+                               train_glc=self.train_glc, compile=bool(self.compiled) if compile is None else compile,
+                               glc_loss=type(self.glc_loss), **self.settings)
+        for net in NETS:
+            new.optimizers[net] = self.optimizers[net].repeated(num_learners, new.weights[net])
+        return new
+
+    # ------------------------------------------------------------------ checkpoints
+    def signature(self) -> dict[str, Any]:
+        """Architecture signature stored in checkpoints (the networks' constructor configs)."""
+        return {k: dict(m.config) for k, m in self._nets.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Learner 0's networks as module state dicts (``gvm``, ``glc``), every learner's weights and
+        optimiser state."""
+        return {"signature": self.signature(), "gvm": self.gvm.state_dict(), "glc": self.glc.state_dict(),
+                "weights": {k: w.clone() for k, w in self.weights.items()},
+                "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+                "num_updates": self.num_updates, "num_gvm_steps": self.num_gvm_steps.clone()}
+
+    def load_state_dict(self, state: dict[str, Any], load_optimizers: bool = True) -> None:
+        """Load a checkpoint; raises ValueError naming every architecture field that differs. The
+        networks of a checkpoint of another number of learners go to every learner."""
+        sig = state.get("signature")
+        if sig is None:
+            raise ValueError("checkpoint has no architecture signature")
+        mine = self.signature()
+        diffs = []
+        for net in NETS:
+            a, b = sig.get(net, {}), mine[net]
+            for k in sorted(set(a) | set(b)):
+                if a.get(k) != b.get(k):
+                    diffs.append(f"{net}.{k}: checkpoint {a.get(k)!r} != model {b.get(k)!r}")
+        if diffs:
+            raise ValueError("checkpoint architecture mismatch: " + "; ".join(diffs))
+        weights = state.get("weights")
+        same_e = weights is not None and all(weights[k].shape[0] == self.E for k in NETS)
+        for net in NETS:
+            if same_e:
+                with torch.no_grad():
+                    self.weights[net].copy_(weights[net])
+            else:
+                module = copy.deepcopy(self._nets[net])
+                module.load_state_dict(state[net])
+                self.set_network(net, module)
+        if load_optimizers and same_e and "optimizers" in state:
+            for net in NETS:
+                self.optimizers[net].load_state_dict(state["optimizers"][net])
+        self.num_updates = int(state.get("num_updates", 0))
+        steps = state.get("num_gvm_steps", 0)
+        self.num_gvm_steps = (steps.clone() if same_e and isinstance(steps, Tensor)
+                              else torch.zeros(self.E, dtype=torch.int64))
+
+    def __repr__(self) -> str:
+        return (f"OnlineGLCLearner(E={self.E}, t_s={self.t_s}, {self.settings}, "
+                f"compiled={bool(self.compiled)})")
+
