@@ -26,6 +26,7 @@ sequential single learners (each its policy call and its update), learner-steps/
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import sys
@@ -143,7 +144,7 @@ def throughput(variant: str, ro, warmup: int, steps: int, seq_steps: int, compil
     pols = [make_glc_policy(s) for s in singles]
     T = ro.shape[1]
     times = []
-    for i in range(1 + seq_steps):
+    for i in range(1 + seq_steps if seq_steps > 0 else 0):
         k = i % T
         obs, tr = _obs(ro, k).clone(), ro[:, k:k + 1]
         t0 = time.perf_counter()
@@ -152,7 +153,7 @@ def throughput(variant: str, ro, warmup: int, steps: int, seq_steps: int, compil
             singles[e].update(tr[e:e + 1])
         if i >= 1:
             times.append(time.perf_counter() - t0)
-    return B / (1e-3 * float(np.median(batched))), B / float(np.median(times))
+    return B / (1e-3 * float(np.median(batched))), (B / float(np.median(times)) if times else math.nan)
 
 
 def main() -> None:

@@ -53,7 +53,7 @@ from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
 from glc_torchrl.models.graphs import DESIRED_MODES, gvm_inputs_from_td, wrap_angle_t
 from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 
-__all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td", "TRANSITION_KEYS"]
+__all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td"]
 
 #: e_c readings (``GLCLoss(error=...)``)
 GLC_ERRORS = ("xy", "lateral")
@@ -65,9 +65,6 @@ ACTION_KEYS = ("steer_cmd_rad", "throttle", "brake")
 NEXT_KEYS = ("pose", "speed_m_s")
 #: vehicle parameters the losses read (``td["params", k]``): the bicycle prior's and the graphs'
 PARAM_KEYS = tuple(BICYCLE_PARAM_KEYS) + ("track_front_m", "track_rear_m")
-#: every entry of a transition the losses read (``read_rows``)
-TRANSITION_KEYS = (OBSERVATION_KEYS + ACTION_KEYS + tuple(("params", k) for k in PARAM_KEYS)
-                   + tuple(("next", k) for k in NEXT_KEYS))
 
 
 def read_rows(td: TensorDictBase, groups: int = 1, *, transitions: bool = True) -> dict[str, Any]:
@@ -81,15 +78,17 @@ def read_rows(td: TensorDictBase, groups: int = 1, *, transitions: bool = True) 
         raise ValueError(f"a batch of {n} rows does not split into {groups} learners")
     shape = (groups, n // groups)
 
-    def get(key):
-        t = td.get(key)
+    def get(src, key):
+        t = src.get(key)
         return t.reshape(*shape, *t.shape[nb:])
 
     keys = OBSERVATION_KEYS + ACTION_KEYS if transitions else OBSERVATION_KEYS
-    rows: dict[str, Any] = {k: get(k) for k in keys}
-    rows["params"] = {k: get(("params", k)) for k in PARAM_KEYS}
+    rows: dict[str, Any] = {k: get(td, k) for k in keys}
+    params = td.get("params")
+    rows["params"] = {k: get(params, k) for k in PARAM_KEYS}
     if transitions:
-        rows["next"] = {k: get(("next", k)) for k in NEXT_KEYS}
+        nxt = td.get("next")
+        rows["next"] = {k: get(nxt, k) for k in NEXT_KEYS}
     mask = td.get(("collector", "mask"), None)
     rows["mask"] = (torch.ones(shape, dtype=torch.bool, device=td.device) if mask is None
                     else mask.reshape(shape).bool())

@@ -9,6 +9,7 @@ import csv
 import json
 import math
 import os
+import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -41,9 +42,10 @@ def check_writable_dir(path: str | os.PathLike, what: str = "output folder", hin
         raise OutputPathError(f"{what} {str(p)!r} cannot be created: {str(existing)!r} is a file, not a folder{hint}")
     try:
         p.mkdir(parents=True, exist_ok=True)
-        probe = p / ".write_probe"
-        probe.write_text("ok")
-        probe.unlink()
+        # a probe of its own: the jobs of a sweep check one folder at the same time
+        fd, probe = tempfile.mkstemp(prefix=".write_probe_", dir=p)
+        os.close(fd)
+        os.unlink(probe)
     except OSError as e:
         raise OutputPathError(f"{what} {str(p)!r} is not writable: {e.strerror or e}{hint}") from None
     return p

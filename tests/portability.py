@@ -88,7 +88,11 @@ def _pytest(env: dict, log: Path, extra: list[str]) -> tuple[int, str, float]:
     cmd = [sys.executable, "-m", "pytest", "-q", "-m", "not slow", "-p", "no:cacheprovider", *TEST_FILES,
            *(f"--deselect={t}" for t in DESELECT), *extra]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, **env, "GLC_NUMERICS_LOG": str(log)},
+    # a torch.compile cache of its own: inductor's cache keys miss the CPU capability, so C++ cached
+    # by a native (AVX2) run does not build under ATEN_CPU_CAPABILITY=default
+    cache = log.with_suffix(".inductor")
+    proc = subprocess.run(cmd, cwd=ROOT, env={**os.environ, **env, "GLC_NUMERICS_LOG": str(log),
+                                              "TORCHINDUCTOR_CACHE_DIR": str(cache)},
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     tail = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr[-500:]

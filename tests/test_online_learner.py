@@ -6,6 +6,7 @@ Comparisons across batch sizes and eager/compiled follow tests/numerics.py's rul
 """
 import copy
 import math
+import shutil
 import warnings
 
 import numpy as np
@@ -20,6 +21,7 @@ from glc_torchrl.controllers import compose, make_pid
 from glc_torchrl.controllers.glc import GLC_VARIANTS, GraphLateralController, OnlineGLCLearner, make_glc_policy
 from glc_torchrl.controllers.online import OnlineLearningPolicy
 from glc_torchrl.learning import StackedAdam
+from glc_torchrl.learning.online_learner import _MaybeCompiled
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
 from glc_torchrl.reference import build_reference
@@ -308,6 +310,54 @@ def test_a_toy_glc_error_compiled_equals_eager(stadium_track):
     runs = _toy_runs(stadium_track, True)
     assert all(c.failed is None for c in runs[2].compiled.values()), {k: c.failed for k, c in runs[2].compiled.items()}
     _assert_toy_runs_agree(runs, "compiled")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("E", [1, 3])
+def test_compiled_gradients_equal_eager_gradients(stadium_track, E):
+    """One gradient call of the compiled step against the eager one, element by element, for one
+    learner and for three (a toy error: the GLC loss of a subclass). Weights after Adam cannot show
+    a wrong gradient (Adam's first steps are about lr x sign(g)); the gradients themselves can."""
+    ro = _env(stadium_track, list(range(E)) if E > 1 else [0]).rollout(
+        3, compose(StanleySine(), make_pid()), break_when_any_done=False)
+    eager, comp = _learner("improved", E=E, loss=ToyLoss), _learner("improved", E=E, loss=ToyLoss, compile=True)
+    batch = ro[:, 2:3] if E > 1 else ro[:, 2]
+    rows = eager._rows(batch, None)
+    for net, args in (("gvm", (eager.weights["gvm"], rows)),
+                      ("glc", (eager.weights["glc"], eager.weights["gvm"], rows))):
+        g_e, out_e = eager._fns[net](*args)
+        g_c, out_c = comp._fns[net](*args)
+        assert comp.compiled[net].failed is None, comp.compiled[net].failed
+        for e in range(E):
+            assert_close_across_paths(g_c[e], g_e[e], steps=GRAD_STAGES, dtype=F32,
+                                      scale=float(g_e[e].abs().max()), msg=f"{net} gradient of learner {e}")
+        assert_close_across_paths(out_c[f"loss_{net}"], out_e[f"loss_{net}"], steps=LOSS_STAGES, dtype=F32)
+
+
+class _Scaled:
+    """A stand-in for a learner: a compiled method that reads a setting of its object."""
+
+    def __init__(self, k):
+        self.k = k
+
+    def f(self, x):
+        return torch.sin(x) * self.k
+
+
+@pytest.mark.skipif(not any(shutil.which(c) for c in ("g++", "c++", "clang++")), reason="no C++ compiler")
+def test_compiled_functions_of_two_learners_never_share_graphs():
+    """The compiled functions keep only their input guards (tensor shapes, grad mode), so they are
+    each object's own: two objects with other settings and equal input shapes get their own
+    graphs, and a new shape compiles anew."""
+    a, b = _Scaled(2.0), _Scaled(3.0)
+    ca, cb = _MaybeCompiled(a.f, a.f, "a"), _MaybeCompiled(b.f, b.f, "b")
+    x = torch.linspace(-1.0, 1.0, 5)
+    assert_close_across_paths(ca(x), 2.0 * torch.sin(x), steps=2)
+    assert_close_across_paths(cb(x), 3.0 * torch.sin(x), steps=2)
+    y = torch.linspace(-1.0, 1.0, 7, dtype=torch.float64)
+    assert cb(y).shape == (7,) and cb(y).dtype == torch.float64
+    assert_close_across_paths(cb(y), 3.0 * torch.sin(y), steps=2)
+    assert ca.failed is None and cb.failed is None
 
 
 def test_compile_failure_falls_back_to_eager_with_one_warning(stadium_track):

@@ -3,9 +3,10 @@
 One code path for any E >= 1 (``num_learners``). The weights of the E GVMs and the E GLCs are two
 ``[E, P]`` tensors (``FlatLayout``); learner e's losses are the LossModules of
 ``glc_torchrl.objectives`` called with its row of weights (``torch.func.functional_call``); the E
-learners are that call under ``torch.func.vmap``; gradients come from ``torch.func.grad``
-(autograd); the optimiser is ``torch.optim.Adam`` over the stacked weights (``StackedAdam``: E
-independent Adams, a learner that skips keeps its moments and step count).
+learners are that call under ``torch.func.vmap`` (``over_learners``; one learner: the same call on
+its slice); gradients come from autograd (``torch.func.grad``); the optimiser is
+``torch.optim.Adam`` over the rows of the stacked weights (``StackedAdam``: E independent Adams, a
+learner that skips keeps its moments and step count).
 
 One online step (``update``) for the transitions of step k (learner e reads its own rows):
 
@@ -21,9 +22,11 @@ compiler, an unsupported platform) they fall back to the same eager functions wi
 from __future__ import annotations
 
 import copy
+import itertools
 import os
 import shutil
 import time
+import types
 import warnings
 from typing import Any, Callable, Mapping, Sequence
 
@@ -58,6 +61,30 @@ def compiler_available() -> bool:
 NETS = ("gvm", "glc")
 
 
+def _tree_map(f: Callable, x):
+    """``f`` on every tensor of nested dicts / tuples / lists."""
+    if isinstance(x, Tensor):
+        return f(x)
+    if isinstance(x, Mapping):
+        return {k: _tree_map(f, v) for k, v in x.items()}
+    if isinstance(x, (tuple, list)):
+        return type(x)(_tree_map(f, v) for v in x)
+    return x
+
+
+def over_learners(fn: Callable, num_learners: int) -> Callable:
+    """``fn`` (one learner's tensors in, out) applied to every learner along dimension 0:
+    ``torch.func.vmap(fn)``; with one learner, ``fn`` on the learner's slice (the same function
+    without a batching transform: vmap's bookkeeping costs more than the maths at batch 1)."""
+    if num_learners > 1:
+        return vmap(fn)
+
+    def one(*args):
+        return _tree_map(lambda t: t.unsqueeze(0), fn(*_tree_map(lambda t: t[0], args)))
+
+    return one
+
+
 def _detached(out: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v.detach() for k, v in out.items()}
 
@@ -74,12 +101,39 @@ class _Steer(nn.Module):
         return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)[0]
 
 
+_FUNCTION_IDS = itertools.count()
+#: inductor's C++ wrapper: the compiled graph's buffer bookkeeping runs in C++, not Python (at batch 1
+#: that bookkeeping, a few hundred buffer views a call, cost more than the kernels)
+_INDUCTOR_OPTIONS = {"cpp_wrapper": True}
+
+
+def _own_code(method: Callable) -> Callable:
+    """``method`` (bound) with a code object of its own: torch.compile keeps its compiled graphs per
+    code object, so a learner whose guards are reduced to its inputs (``_input_guards``) never runs
+    another learner's graph (other settings, other networks) that happens to take equal shapes."""
+    f = method.__func__
+    code = f.__code__.replace(co_name=f"{f.__name__}_{next(_FUNCTION_IDS)}")
+    return types.MethodType(types.FunctionType(code, f.__globals__, code.co_name, f.__defaults__, f.__closure__),
+                            method.__self__)
+
+
+def _input_guards(entries) -> list[bool]:
+    """torch.compile's ``guard_filter_fn``: keep the guards on the call's tensors (shape, dtype,
+    stride: another shape compiles anew) and the global state (grad mode etc.), drop the thousands on
+    the learner's modules, layout names and settings, which are fixed for the learner's life (its
+    compiled functions are its own, ``_own_code``). Those cost ~0.3 ms a call at batch 1."""
+    return [e.guard_type in ("GLOBAL_STATE", "SHAPE_ENV")
+            or (e.guard_type == "TENSOR_MATCH" and not e.is_global and not isinstance(e.value, nn.Parameter))
+            for e in entries]
+
+
 class _MaybeCompiled:
     """``fn`` through ``torch.compile``; after a failure to compile, ``eager`` (the same maths, warned once)."""
 
     def __init__(self, fn: Callable, eager: Callable, name: str):
         self.fn, self.name = eager, name
-        self.compiled = torch.compile(fn, dynamic=False)
+        self.compiled = torch.compile(_own_code(fn), dynamic=False,
+                                      options={"guard_filter_fn": _input_guards, **_INDUCTOR_OPTIONS})
         self.failed: BaseException | None = None
         self.compile_s: float | None = None
 
@@ -166,33 +220,49 @@ class OnlineGLCLearner:
                               tie_weights=False)
         return out["loss_glc"], out
 
-    # ------------------------------------------------------------------ E learners (vmap)
-    # The E learners' losses are one vmapped call; their gradients come from autograd: eagerly a
-    # backward pass through the vmapped forward (an ordinary autograd graph on the [E, ...] tensors,
-    # the fastest eager form), compiled ``vmap(grad(.))`` (one graph, forward and backward, without
-    # the autograd engine at run time). Learners share no weight, so the gradient of the summed
-    # losses is each learner's own.
+    # ------------------------------------------------------------------ E learners (over_learners)
+    # The E learners' losses are one call over the learners (``over_learners``); their gradients
+    # come from autograd, of the learners' summed loss with respect to the [E, P] weights (the
+    # learners share no weight, so that is each learner's own gradient): eagerly a backward pass
+    # through the forward (an ordinary autograd graph on the [E, ...] tensors), compiled
+    # ``torch.func.grad`` of the same sum (one graph, forward and backward, without the autograd
+    # engine at run time). Not ``vmap(grad(.))``: torch 2.13's inductor compiles that wrong for
+    # E > 1 (gradients off by more than their size; tests/test_online_learner.py compares).
+    def _gvm_total(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        loss, out = over_learners(self._gvm_terms, self.E)(w_gvm, rows)
+        return loss.sum(), _detached(out)
+
+    def _glc_total(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
+        loss, out = over_learners(self._glc_terms, self.E)(w_glc, w_gvm, rows)
+        return loss.sum(), _detached(out)
+
     def _gvm_grads(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
         w = w_gvm.detach().requires_grad_()
-        loss, out = vmap(self._gvm_terms)(w, rows)
-        return torch.autograd.grad(loss.sum(), w)[0], _detached(out)
+        loss, out = self._gvm_total(w, rows)
+        return torch.autograd.grad(loss, w)[0], out
 
     def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
         w = w_glc.detach().requires_grad_()
-        loss, out = vmap(self._glc_terms)(w, w_gvm, rows)
-        return torch.autograd.grad(loss.sum(), w)[0], _detached(out)
+        loss, out = self._glc_total(w, w_gvm, rows)
+        return torch.autograd.grad(loss, w)[0], out
 
+    # One learner: ``grad`` of its loss on its slice (no sum, no scatter of the gradient into [1, P]
+    # in the backward graph: the same gradient, a smaller graph).
     def _gvm_grads_in_graph(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return vmap(grad(self._gvm_terms, has_aux=True))(w_gvm, rows)
+        if self.E == 1:
+            return over_learners(grad(self._gvm_terms, has_aux=True), 1)(w_gvm, rows)
+        return grad(self._gvm_total, has_aux=True)(w_gvm, rows)
 
     def _glc_grads_in_graph(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return vmap(grad(self._glc_terms, has_aux=True))(w_glc, w_gvm, rows)
+        if self.E == 1:
+            return over_learners(grad(self._glc_terms, has_aux=True), 1)(w_glc, w_gvm, rows)
+        return grad(self._glc_total, has_aux=True)(w_glc, w_gvm, rows)
 
     def _steer_all(self, w_glc: Tensor, rows: Mapping) -> Tensor:
         def one(w, r):
             return functional_call(self._steer_module, self._named("glc", w), (r,))
 
-        return vmap(one)(w_glc, rows)
+        return over_learners(one, self.E)(w_glc, rows)
 
     def compile(self, enabled: bool = True) -> None:
         """Run ``steer`` and ``update`` through ``torch.compile`` (``enabled=False``: eagerly)."""
@@ -263,9 +333,9 @@ class OnlineGLCLearner:
         rows = self._rows(batch, None)
         with torch.no_grad():
             if net == "gvm":
-                return vmap(lambda w, r: self._gvm_terms(w, r)[1])(self.weights["gvm"], rows)
+                return over_learners(lambda w, r: self._gvm_terms(w, r)[1], self.E)(self.weights["gvm"], rows)
             if net == "glc":
-                return vmap(lambda wc, wm, r: self._glc_terms(wc, wm, r)[1])(self.weights["glc"], self.weights["gvm"],
+                return over_learners(lambda wc, wm, r: self._glc_terms(wc, wm, r)[1], self.E)(self.weights["glc"], self.weights["gvm"],
                                                                              rows)
         raise ValueError(f"unknown network {net!r}; networks: {', '.join(NETS)}")
 

@@ -1,13 +1,11 @@
 """``torch.optim.Adam`` over the ``[E, P]`` weights of E learners, with learners that skip a step.
 
-Adam is element-wise, so one optimiser over a stacked ``[E, P]`` tensor is E independent Adams, as
-long as all of them step together: one ``step`` count per tensor is shared. A learner that skips an
-update (its epsilon gate, no valid row, an ended episode) must keep its moments AND its step count
-(Adam's bias correction depends on it). ``StackedAdam.step(grad, active)`` therefore keeps a step
-count per learner and runs ``torch.optim.Adam.step`` once per group of active learners that share a
-count, with the optimiser's ``step`` state set to that count and the weights and moments of every
-other learner restored afterwards. In the usual case (all learners step every time) that is one
-plain ``Adam.step``.
+Adam is element-wise, so E learners' Adams are one ``torch.optim.Adam`` whose parameters are the E
+rows of the stacked ``[E, P]`` weights (views: the optimiser updates the stacked tensor in place).
+Each row is a parameter of its own, so each learner has its own moments and its own step count
+(Adam's bias correction depends on it), and a learner that skips an update (its epsilon gate, no
+valid row, an ended episode) is a row whose ``.grad`` is None: ``torch.optim`` leaves it, its
+moments and its count as they were. The fused implementation updates all rows in one kernel.
 """
 from __future__ import annotations
 
@@ -30,80 +28,51 @@ class StackedAdam:
             raise ValueError(f"StackedAdam: weights must be [E, P], got shape {tuple(weights.shape)}")
         self.weights = weights
         self.lr = float(lr)
+        self.rows = list(weights.detach().unbind(0))  # learner e's parameter: a view of row e
         # fused: one C++ kernel for the whole update (torch.optim's own; the same maths)
-        self.opt = torch.optim.Adam([weights], lr=self.lr, fused=weights.device.type in ("cpu", "cuda"))
-        self.steps = torch.zeros(weights.shape[0], dtype=torch.int64)
-        self._same_count = True  # every learner has stepped as often as every other
-
-    def _state(self) -> dict[str, Any]:
-        return self.opt.state[self.weights]
+        self.opt = torch.optim.Adam(self.rows, lr=self.lr, fused=weights.device.type in ("cpu", "cuda"))
 
     def step(self, grad: Tensor, active: Tensor) -> None:
         """One Adam step of the learners where ``active`` [E] (bool) is True, with ``grad`` [E, P]."""
-        active = active.to(torch.bool)
-        w = self.weights
-        if self._same_count and bool(active.all()):  # the usual case: one plain Adam step
-            w.grad = grad.detach().to(w.dtype)
-            self.opt.step()
-            w.grad = None
-            self.steps += 1
+        flags = active.reshape(-1).tolist()
+        if not any(flags):
             return
-        if not bool(active.any()):
-            return
-        self._same_count = False
-        w.grad = grad.detach().to(w.dtype)
-        counts = self.steps[active].unique()
-        for c in counts.tolist():
-            members = active & (self.steps == c)
-            others = ~members
-            keep = bool(others.any())
-            st = self._state()
-            if keep and st:
-                saved = [t[others].clone() for t in (w.detach(), st["exp_avg"], st["exp_avg_sq"])]
-            elif keep:
-                saved = [w.detach()[others].clone()]
-            if st:
-                st["step"].fill_(float(c))  # this group's own count (Adam adds one)
-            self.opt.step()
-            if keep:
-                st = self._state()
-                with torch.no_grad():
-                    w[others] = saved[0]
-                    if len(saved) == 3:
-                        st["exp_avg"][others] = saved[1]
-                        st["exp_avg_sq"][others] = saved[2]
-                    else:  # the first step created the moments: zero for the learners that did not step
-                        st["exp_avg"][others] = 0.0
-                        st["exp_avg_sq"][others] = 0.0
-        w.grad = None
-        self.steps[active] += 1
+        grads = grad.detach().to(self.weights.dtype).unbind(0)
+        for row, g, on in zip(self.rows, grads, flags):
+            row.grad = g if on else None
+        self.opt.step()
+        for row in self.rows:
+            row.grad = None
+
+    @property
+    def steps(self) -> Tensor:
+        """[E] int64: the Adam steps each learner has taken."""
+        return torch.tensor([int(self.opt.state[r]["step"]) if r in self.opt.state else 0 for r in self.rows],
+                            dtype=torch.int64)
 
     def moments(self) -> tuple[Tensor, Tensor]:
-        """(exp_avg, exp_avg_sq) [E, P] (zeros before the first step)."""
-        st = self._state()
-        if not st:
-            z = torch.zeros_like(self.weights)
-            return z, z.clone()
-        return st["exp_avg"], st["exp_avg_sq"]
+        """(exp_avg, exp_avg_sq) [E, P] (zeros for a learner that has not stepped)."""
+        def stacked(key):
+            return torch.stack([self.opt.state[r][key] if r in self.opt.state else torch.zeros_like(r)
+                                for r in self.rows])
+
+        return stacked("exp_avg"), stacked("exp_avg_sq")
 
     def repeated(self, num_learners: int, weights: Tensor) -> "StackedAdam":
         """An optimiser of ``weights`` [num_learners, P] whose every learner has learner 0's state."""
         new = StackedAdam(weights, self.lr)
-        st = self.state_dict()
-        adam = st["adam"]
-        adam = {**adam, "state": {k: {**s, "exp_avg": s["exp_avg"][:1].repeat(num_learners, 1),
-                                      "exp_avg_sq": s["exp_avg_sq"][:1].repeat(num_learners, 1),
-                                      "step": s["step"].clone()} for k, s in adam["state"].items()}}
-        new.load_state_dict({"lr": self.lr, "steps": st["steps"][:1].repeat(num_learners), "adam": adam})
+        first = self.opt.state_dict()["state"].get(0)
+        if first is not None:
+            adam = new.opt.state_dict()
+            adam["state"] = {i: {k: v.clone() for k, v in first.items()} for i in range(num_learners)}
+            new.opt.load_state_dict(adam)
         return new
 
     def state_dict(self) -> dict[str, Any]:
-        return {"lr": self.lr, "steps": self.steps.clone(), "adam": self.opt.state_dict()}
+        return {"lr": self.lr, "adam": self.opt.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.lr = float(state["lr"])
         self.opt.load_state_dict(state["adam"])
         for g in self.opt.param_groups:
             g["lr"] = self.lr
-        self.steps = state["steps"].clone()
-        self._same_count = bool((self.steps == self.steps[0]).all())
