@@ -89,6 +89,30 @@ def _detached(out: dict[str, Tensor]) -> dict[str, Tensor]:
     return {k: v.detach() for k, v in out.items()}
 
 
+def grads_over_learners(terms: Callable, num_learners: int, in_graph: bool = False) -> Callable:
+    """``(w [E, P], *args) -> (gradient [E, P], terms' outputs [E])`` of E learners whose loss is
+    ``terms(w_e, *args_e) -> (loss, outputs)``: autograd of the learners' summed loss (they share no
+    weight, so that is each learner's own gradient). Eagerly a backward pass through the forward;
+    ``in_graph`` (for torch.compile) ``torch.func.grad`` of the same sum, one graph forward and
+    backward. Not ``vmap(grad(.))``: torch 2.13's inductor compiles that wrong for E > 1
+    (tests/test_online_learner.py compares the gradients); one learner takes ``grad`` of its own loss
+    on its slice (the same gradient, a smaller graph than the sum's)."""
+    def total(w, *args):
+        loss, out = over_learners(terms, num_learners)(w, *args)
+        return loss.sum(), _detached(out)
+
+    if not in_graph:
+        def eager(w, *args):
+            w = w.detach().requires_grad_()
+            loss, out = total(w, *args)
+            return torch.autograd.grad(loss, w)[0], out
+
+        return eager
+    if num_learners == 1:
+        return over_learners(grad(terms, has_aux=True), 1)
+    return grad(total, has_aux=True)
+
+
 class _Steer(nn.Module):
     """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward."""
 
@@ -202,10 +226,7 @@ class OnlineGLCLearner:
         self.train_gvm, self.train_glc = bool(train_gvm), bool(train_glc)
         self.num_updates = 0
         self.num_gvm_steps = torch.zeros(self.E, dtype=torch.int64)
-        self._fns: dict[str, Callable] = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
-        self.compiled: dict[str, _MaybeCompiled] = {}
-        if compile:
-            self.compile()
+        self.compile(bool(compile))
 
     # ------------------------------------------------------------------ one learner's maths
     def _named(self, net: str, w: Tensor) -> dict[str, Tensor]:
@@ -221,42 +242,17 @@ class OnlineGLCLearner:
         return out["loss_glc"], out
 
     # ------------------------------------------------------------------ E learners (over_learners)
-    # The E learners' losses are one call over the learners (``over_learners``); their gradients
-    # come from autograd, of the learners' summed loss with respect to the [E, P] weights (the
-    # learners share no weight, so that is each learner's own gradient): eagerly a backward pass
-    # through the forward (an ordinary autograd graph on the [E, ...] tensors), compiled
-    # ``torch.func.grad`` of the same sum (one graph, forward and backward, without the autograd
-    # engine at run time). Not ``vmap(grad(.))``: torch 2.13's inductor compiles that wrong for
-    # E > 1 (gradients off by more than their size; tests/test_online_learner.py compares).
-    def _gvm_total(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        loss, out = over_learners(self._gvm_terms, self.E)(w_gvm, rows)
-        return loss.sum(), _detached(out)
-
-    def _glc_total(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        loss, out = over_learners(self._glc_terms, self.E)(w_glc, w_gvm, rows)
-        return loss.sum(), _detached(out)
-
     def _gvm_grads(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        w = w_gvm.detach().requires_grad_()
-        loss, out = self._gvm_total(w, rows)
-        return torch.autograd.grad(loss, w)[0], out
+        return grads_over_learners(self._gvm_terms, self.E)(w_gvm, rows)
 
     def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        w = w_glc.detach().requires_grad_()
-        loss, out = self._glc_total(w, w_gvm, rows)
-        return torch.autograd.grad(loss, w)[0], out
+        return grads_over_learners(self._glc_terms, self.E)(w_glc, w_gvm, rows)
 
-    # One learner: ``grad`` of its loss on its slice (no sum, no scatter of the gradient into [1, P]
-    # in the backward graph: the same gradient, a smaller graph).
     def _gvm_grads_in_graph(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        if self.E == 1:
-            return over_learners(grad(self._gvm_terms, has_aux=True), 1)(w_gvm, rows)
-        return grad(self._gvm_total, has_aux=True)(w_gvm, rows)
+        return grads_over_learners(self._gvm_terms, self.E, in_graph=True)(w_gvm, rows)
 
     def _glc_grads_in_graph(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        if self.E == 1:
-            return over_learners(grad(self._glc_terms, has_aux=True), 1)(w_glc, w_gvm, rows)
-        return grad(self._glc_total, has_aux=True)(w_glc, w_gvm, rows)
+        return grads_over_learners(self._glc_terms, self.E, in_graph=True)(w_glc, w_gvm, rows)
 
     def _steer_all(self, w_glc: Tensor, rows: Mapping) -> Tensor:
         def one(w, r):
@@ -267,8 +263,8 @@ class OnlineGLCLearner:
     def compile(self, enabled: bool = True) -> None:
         """Run ``steer`` and ``update`` through ``torch.compile`` (``enabled=False``: eagerly)."""
         if not enabled:
-            self.compiled = {}
-            self._fns = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
+            self.compiled: dict[str, _MaybeCompiled] = {}
+            self._fns: dict[str, Callable] = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
             return
         self.compiled = {"steer": _MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
                          "gvm": _MaybeCompiled(self._gvm_grads_in_graph, self._gvm_grads, "GVM update"),
@@ -335,8 +331,8 @@ class OnlineGLCLearner:
             if net == "gvm":
                 return over_learners(lambda w, r: self._gvm_terms(w, r)[1], self.E)(self.weights["gvm"], rows)
             if net == "glc":
-                return over_learners(lambda wc, wm, r: self._glc_terms(wc, wm, r)[1], self.E)(self.weights["glc"], self.weights["gvm"],
-                                                                             rows)
+                return over_learners(lambda wc, wm, r: self._glc_terms(wc, wm, r)[1], self.E)(
+                    self.weights["glc"], self.weights["gvm"], rows)
         raise ValueError(f"unknown network {net!r}; networks: {', '.join(NETS)}")
 
     def reset_optimizer(self, net: str, lr: float) -> None:
