@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from envs.builders import make_perturbed_params  # noqa: E402
+from envs.perturbations.steer_offset import SteerOffset  # noqa: E402
 from envs.plants import make_plant  # noqa: E402
 from envs.track_env import TrackEnv  # noqa: E402
 from glc_torchrl.controllers import compose, make_pid  # noqa: E402
@@ -86,9 +87,9 @@ def make_learner(variant: str, seed: int = 0, E: int = 1, compile: bool = False)
 
 def rollout(track, B: int, steps: int):
     """[B, steps] transitions; B > 1 rows get steering offsets in [-0.04, 0.04] rad."""
-    params = make_perturbed_params(get_vehicle("tesla_model3"), "none", B)
-    if B > 1:
-        params.set_("steer_offset_rad", torch.linspace(-0.04, 0.04, B, dtype=torch.float64))
+    offsets = torch.linspace(-0.04, 0.04, B).tolist() if B > 1 else [0.0]
+    params = make_perturbed_params(get_vehicle("tesla_model3"),
+                                   [[SteerOffset(offset_deg=math.degrees(o))] if B > 1 else [] for o in offsets], B)
     env = TrackEnv(track, build_reference(track), make_plant("dynamic"), params, seed=0, start_s_m=0.0)
     return env.rollout(steps, compose(DitheredStanley(), make_pid()), break_when_any_done=False)
 

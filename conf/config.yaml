@@ -13,11 +13,11 @@ defaults:
 
 hydra:
   run:
-    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${controller.name}_${track.name}_${perturb.name}
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${controller.name}_${track.name}_${perturb_dirname:${perturb}}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # the vehicle too, so the cells of Table VI (one controller, three cars) do not collide
-    subdir: ${hydra.job.num}_${controller.name}_${track.name}_${perturb.name}_${vehicle.name}_${plant.name}
+    subdir: ${hydra.job.num}_${controller.name}_${track.name}_${perturb_dirname:${perturb}}_${vehicle.name}_${plant.name}
   job:
     chdir: false
   callbacks:

@@ -12,10 +12,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from envs.perturbations import apply_perturbations, get_perturbation
+from envs.perturbations import apply_perturbations, rows_from_spec
 from envs.plants import make_plant as _make_plant_by_name
 from envs.plants.base import Plant
-from envs.track_env import TrackEnv, ensure_env_params
+from envs.track_env import TrackEnv
 from glc_torchrl.controllers import compose, make_mpc, make_pid, make_stanley
 from glc_torchrl.reference import ReferenceTrajectory, SpeedProfileConfig, build_reference
 from glc_torchrl.tracks import Track, load_track
@@ -48,15 +48,13 @@ def make_plant(cfg) -> Plant:
     return _make_plant_by_name(cfg.name, **kwargs)
 
 
-def make_perturbed_params(vehicle: VehicleParams, perturb_name, batch_size: int) -> TensorDictBase:
-    """[B] parameters of ``vehicle`` with ``perturb_name`` applied: one name for every row, or a
-    sequence of B names (one condition per row)."""
-    for name in ([perturb_name] if isinstance(perturb_name, str) else list(perturb_name)):
-        get_perturbation(name)  # unknown names fail before anything is built
-    if not isinstance(perturb_name, str):
-        perturb_name = [str(n) for n in perturb_name]
-    params = ensure_env_params(make_params(vehicle, batch_size, dtype=torch.float64))
-    return apply_perturbations(params, perturb_name)
+def make_perturbed_params(vehicle: VehicleParams, perturb, batch_size: int) -> TensorDictBase:
+    """[B] parameters of ``vehicle`` with the perturbations ``perturb`` stored in ``params["perturb"]``:
+    a preset or kind name, a composed ``perturb`` config node, perturbation objects (every row), or a
+    sequence of B of those (one condition per row; ``envs.perturbations.rows_from_spec``)."""
+    rows = rows_from_spec(perturb, batch_size)  # unknown names and bad settings fail before anything is built
+    params = make_params(vehicle, batch_size, dtype=torch.float64)
+    return apply_perturbations(params, rows)
 
 
 def make_env(track: Track, reference: ReferenceTrajectory, plant: Plant, params: TensorDictBase, cfg_env,

@@ -5,10 +5,11 @@
 - a numeric field outside its declared range (``glc_torchrl.validation``), a vehicle override
   outside ``glc_torchrl.vehicles.PARAM_RANGES``, a required value left unset;
 - ``track=file`` without ``track.path``, a ``track.path`` that is a folder or does not exist;
-- a perturbation that the plant cannot feel (``perturb=D2`` edits the tire friction, which the
-  ``kinematic`` plant does not model);
+- a perturbation with an unknown name or setting, a value out of its range, or one that the plant
+  cannot feel (``perturb=D2`` edits the tire friction, which the ``kinematic`` plant does not model);
 - an MPC horizon longer than the reference window the env provides;
-- (``group_list_errors``, from the command line) a list given for a one-option group.
+- (``group_list_errors``, from the command line) a list given for a one-option group, or two
+  perturbation kinds in ``perturb=[...]``.
 
 :class:`RunConfigCheck` is the Hydra callback (``conf/config.yaml``) that runs it right after
 composition, before Hydra creates the output folder: a refused run leaves nothing behind.
@@ -19,7 +20,7 @@ from __future__ import annotations
 import sys
 from typing import Any, Sequence
 
-from envs.perturbations import PerturbationError, check_applies
+from envs.perturbations import KINDS, PerturbationError, check_applies, from_config, resolve_name
 from envs.plants import PLANTS, plant_class
 from glc_torchrl.tracks.io import track_file_problem
 from glc_torchrl.validation import ConfigValueError, check_config
@@ -43,14 +44,16 @@ def _combination_errors(cfg: Any) -> list[str]:
             errors.append(f"track.path = {str(track.path)!r}: {problem}")
     plant = str(cfg.plant.name) if cfg.get("plant") is not None else None
     names = list(cfg.run.get("row_perturbs") or []) if cfg.get("run") is not None else []
-    if not names and cfg.get("perturb") is not None:
-        names = [str(cfg.perturb.name)]
-    if plant in PLANTS and names:
+    try:
+        perturbations = [q for n in names for q in resolve_name(str(n))] if names else from_config(cfg.get("perturb"))
+    except PerturbationError as e:
+        errors.append(str(e))
+        perturbations = []
+    if plant in PLANTS and perturbations:
         try:
-            check_applies(names, plant, plant_class(plant).param_keys)
-        except PerturbationError as e:  # an unknown name is reported by make_perturbed_params
-            if "unknown perturbation" not in str(e):
-                errors.append(str(e))
+            check_applies(perturbations, plant, plant_class(plant).param_keys)
+        except PerturbationError as e:
+            errors.append(str(e))
     controller, env = cfg.get("controller"), cfg.get("env")
     if controller is not None and env is not None and str(controller.get("name")) == "mpc":
         if int(controller.horizon) > int(env.horizon):
@@ -59,22 +62,33 @@ def _combination_errors(cfg: Any) -> list[str]:
     return errors
 
 
-#: config groups of which a run takes one option
-SINGLE_CHOICE_GROUPS = ("controller", "track", "vehicle", "plant", "perturb", "run", "logger")
+#: config groups of which a run takes one option (``perturb`` takes a list of presets, below)
+SINGLE_CHOICE_GROUPS = ("controller", "track", "vehicle", "plant", "run", "logger")
 
 
 def group_list_errors(overrides: Sequence[str]) -> list[str]:
-    """A list given for a one-option group (``'perturb=[D1,D2]'``): Hydra merges the options into
-    one config, so the last one's values win and the run would be labelled with them alone."""
+    """A list given for a one-option group (``'vehicle=[a,b]'``): Hydra merges the options into one
+    config, so the last one's values win and the run would be labelled with them alone. ``perturb``
+    takes a list (its presets are entries of their own), but at most one kind: kinds set their
+    settings at ``perturb.*``, so two would overwrite each other."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     errors = []
     for o in OverridesParser.create().parse_overrides(list(overrides)):
         group = o.key_or_group
-        if group in SINGLE_CHOICE_GROUPS and not o.is_sweep_override() and isinstance(o.value(), list):
+        if o.is_sweep_override() or not isinstance(o.value(), list):
+            continue
+        if group in SINGLE_CHOICE_GROUPS:
             errors.append(f"{o.input_line}: the {group} group takes one option (Hydra would merge the list into "
                           f"one config, the last option's values winning); pick one, or sweep them: "
                           f"-m {group}={','.join(str(v) for v in o.value())}")
+        elif group == "perturb":
+            kinds = [str(v) for v in o.value() if str(v) in KINDS]
+            if len(kinds) > 1:
+                errors.append(f"{o.input_line}: {' and '.join(kinds)} are perturbation kinds, whose settings all "
+                              "live at perturb.* and would overwrite each other; combine one kind with presets, or "
+                              "write a preset for the others (conf/perturb/<name>.yaml, first line "
+                              "'# @package perturb.<name>', then kind: ... and its settings)")
     return errors
 
 

@@ -13,6 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.perturbations import PERTURB_KEY, PerturbationError, kinds_in, weight
 from envs.plants.base import Plant
 from glc_torchrl.reference import REF_COLUMNS, ReferenceTrajectory
 from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
@@ -22,19 +23,16 @@ from glc_torchrl.tracks import Track, project, project_near, wrap_angle
 TERMINATION_REASONS = ("running", "lap_completed", "off_track", "non_finite", "max_steps")
 RUNNING, LAP_COMPLETED, OFF_TRACK, NON_FINITE, MAX_STEPS = range(5)
 
-#: Parameters the env itself reads (the plant reads the vehicle ones); filled with 0 if absent.
-ENV_PARAM_KEYS = ("steer_offset_rad", "pose_noise_std_m", "heading_noise_std_rad")
-
 #: Order of the four wheel nodes in ``wheels_xy_m`` / ``wheels_sd_m``.
 WHEEL_ORDER = ("front_left", "front_right", "rear_left", "rear_right")
 
-
-def ensure_env_params(params: TensorDictBase) -> TensorDictBase:
-    for key in ENV_PARAM_KEYS:
-        if key not in params.keys():
-            params.set(key, torch.zeros(params.batch_size, dtype=params.get("wheelbase_m").dtype,
-                                        device=params.device))
-    return params
+#: ``td["truth", k]``: the true values of observed quantities that an observation perturbation can
+#: change (the metrics, the trace and the MCAP read these; equal to the observed ones otherwise).
+TRUTH_KEYS = ("pose", "speed_m_s", "frenet_s_m", "lateral_error_m", "heading_error_rad", "curvature_1_m")
+#: observed keys computed from the measured pose / speed (the rest: from the plant's true state)
+MEASURED_KEYS = ("pose", "speed_m_s", "wheels_xy_m", "wheels_heading_rad", "wheels_sd_m", "frenet_s_m",
+                 "lateral_error_m", "heading_error_rad", "front_lateral_error_m", "front_heading_error_rad",
+                 "curvature_1_m", "ref_speed_m_s")
 
 
 class TrackEnv(EnvBase):
@@ -82,7 +80,9 @@ class TrackEnv(EnvBase):
         self.reference = reference
         self.plant = plant
         self.dtype = torch.float64
-        self.default_params = ensure_env_params(params.clone()).to(self.device)
+        self.default_params = params.clone().to(self.device)
+        #: the perturbation kinds of this env's rows (``params["perturb"]``), in the order they act
+        self.perturbations = kinds_in(self.default_params)
         self.dt_s = float(dt_s)
         self.horizon = int(horizon)
         self.off_track_margin_m = float(off_track_margin_m)
@@ -92,6 +92,7 @@ class TrackEnv(EnvBase):
             3 * reference.reference_lap_time_s * self.laps / self.dt_s) + 100
         self.initial_speed_m_s = initial_speed_m_s
         self.start_s_m = float(start_s_m)
+        self._memory_template = self._initial_memory(self.default_params)
         self._make_spec()
         self._generator = torch.Generator(device="cpu")
         self._set_seed(seed)
@@ -101,10 +102,18 @@ class TrackEnv(EnvBase):
         B = self.batch_size
         f64 = dict(dtype=self.dtype, device=self.device)
         scalar = lambda: Unbounded(shape=B, **f64)  # noqa: E731
-        param_spec = Composite(
-            {k: Unbounded(shape=B, dtype=v.dtype, device=self.device) for k, v in self.default_params.items()},
-            shape=B, device=self.device,
-        )
+        def composite_like(td: TensorDictBase) -> Composite:
+            return Composite({k: composite_like(v) if isinstance(v, TensorDictBase)
+                              else Unbounded(shape=v.shape, dtype=v.dtype, device=self.device) for k, v in td.items()},
+                             shape=B, device=self.device)
+
+        extra = {}
+        if self.perturbations:
+            # per kind its weight w(t) at the observation's time, and the memory of action kinds
+            extra["perturb_weight"] = Composite({c.kind: scalar() for c in self.perturbations}, shape=B,
+                                                device=self.device)
+        if self._memory_template is not None:
+            extra["perturb_memory"] = composite_like(self._memory_template)
         self.observation_spec = Composite(
             pose=Unbounded(shape=(*B, 3), **f64),  # x_m, y_m, heading_rad at the centre of the wheelbase
             speed_m_s=scalar(),
@@ -129,7 +138,11 @@ class TrackEnv(EnvBase):
             terminated_reason=Unbounded(shape=B, dtype=torch.int64, device=self.device),
             lap_completed=Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=self.device),
             plant_state=Unbounded(shape=(*B, self.plant.state_dim), **f64),
-            params=param_spec,
+            truth=Composite(pose=Unbounded(shape=(*B, 3), **f64), speed_m_s=scalar(), frenet_s_m=scalar(),
+                            lateral_error_m=scalar(), heading_error_rad=scalar(), curvature_1_m=scalar(),
+                            shape=B, device=self.device),
+            params=composite_like(self.default_params),
+            **extra,
             shape=B,
             device=self.device,
         )
@@ -158,7 +171,11 @@ class TrackEnv(EnvBase):
         B = self.batch_size[0]
         if tensordict is not None and "params" in tensordict.keys():
             # The caller's params (e.g. a perturbation edit) are the start condition.
-            params = ensure_env_params(tensordict.get("params").clone())
+            params = tensordict.get("params").clone()
+            if [c.kind for c in kinds_in(params)] != [c.kind for c in self.perturbations]:
+                raise PerturbationError(
+                    f"reset params hold the perturbation kinds {[c.kind for c in kinds_in(params)]}, the env was "
+                    f"built for {[c.kind for c in self.perturbations]}; build an env for those rows")
         else:
             params = self.default_params.clone()
         s0 = torch.full((B,), self.start_s_m, dtype=self.dtype, device=self.device)
@@ -168,13 +185,16 @@ class TrackEnv(EnvBase):
             speed = self.reference.speed(s0)
         else:
             speed = torch.full((B,), float(self.initial_speed_m_s), dtype=self.dtype, device=self.device)
-        state = self.plant.initial_state(pose, speed, params)
+        zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
+        state = self.plant.initial_state(pose, speed, self._plant_params(params, zeros))
         # Progress is the unwrapped arc length, from the start's s: the reference waypoints are laid
         # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
         progress = s0.clone()
-        zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
         out, _ = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
+        memory = self._initial_memory(params)
+        if memory is not None:
+            out.set("perturb_memory", memory)
         no = torch.zeros(B, dtype=torch.bool, device=self.device)
         out.update(self._done_entries(no, no))
         return out
@@ -188,18 +208,21 @@ class TrackEnv(EnvBase):
         steer_cmd = td.get("steer_cmd_rad").to(self.dtype).clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
         throttle = td.get("throttle").to(self.dtype).clamp(0.0, 1.0)
         brake = td.get("brake").to(self.dtype).clamp(0.0, 1.0)
-        # Action channel: the misalignment offset acts between the command and the plant (D1).
-        action = torch.stack([steer_cmd + params.get("steer_offset_rad"), throttle, brake], dim=-1)
+        # the perturbations' clock: whole steps times t_s (an onset at k t_s acts from step k exactly)
+        t_now = (steps - 1).to(self.dtype) * self.dt_s
+        steer, memory = self._act(steer_cmd, params, t_now, td.get("perturb_memory", None))
+        action = torch.stack([steer, throttle, brake], dim=-1)
+        plant_params = self._plant_params(params, t_now)
         if self.plant.needs_observation:
-            new_state = self.plant.step(state, action, params, self.dt_s, observation=td)
+            new_state = self.plant.step(state, action, plant_params, self.dt_s, observation=td)
         else:
-            new_state = self.plant.step(state, action, params, self.dt_s)
+            new_state = self.plant.step(state, action, plant_params, self.dt_s)
 
         finite = self.plant.is_finite(new_state)
         # A non-finite plant state ends the episode; its rows keep the last finite state so the
         # TensorDict stays usable and nothing computed before is lost.
         new_state = torch.where(finite.unsqueeze(-1), new_state, state)
-        prev_s = td.get("frenet_s_m")
+        prev_s = td.get(("truth", "frenet_s_m"))
         t = td.get("t_s") + self.dt_s
         obs, (width_left, width_right) = self._observe(new_state, params, td.get("progress_s_m"), t, steps,
                                                        steer_cmd, prev_s=prev_s)
@@ -220,7 +243,56 @@ class TrackEnv(EnvBase):
         obs.set("lap_completed", lap_done.unsqueeze(-1))
         obs.set("reward", -(d * d).unsqueeze(-1))
         obs.update(self._done_entries(terminated, truncated))
+        if memory is not None:
+            obs.set("perturb_memory", memory)
         return obs
+
+    # ------------------------------------------------------------------ perturbation channels
+    def _kind_params(self, params: TensorDictBase, kind: str) -> TensorDictBase:
+        return params.get((PERTURB_KEY, kind))
+
+    def _initial_memory(self, params: TensorDictBase) -> TensorDictBase | None:
+        mem = {}
+        for c in self.perturbations:
+            if c.channel == "action":
+                m = c.initial_memory(self._kind_params(params, c.kind), self.dt_s)
+                if m:
+                    mem[c.kind] = TensorDict(m, batch_size=params.batch_size, device=self.device)
+        if not mem:
+            return None
+        out = TensorDict(mem, batch_size=params.batch_size, device=self.device)
+        template = getattr(self, "_memory_template", None)
+        if template is not None and any(out.get(k).shape != template.get(k).shape
+                                        for k in template.keys(True, True)):
+            raise PerturbationError("reset params need a longer perturbation memory (e.g. a longer actuator "
+                                    "delay) than the env was built for; build the env with those params")
+        return out
+
+    def _act(self, steer_cmd, params, t_s, memory):
+        """Action channel: the kinds act on the steering path in their ``order``."""
+        new_memory = {} if memory is not None else None
+        for c in self.perturbations:
+            if c.channel != "action":
+                continue
+            p = self._kind_params(params, c.kind)
+            mem = dict(memory.get(c.kind).items()) if memory is not None and c.kind in memory.keys() else {}
+            steer_cmd, mem = c.apply(steer_cmd, p, weight(p, t_s), mem, self.dt_s)
+            if mem:
+                new_memory[c.kind] = TensorDict(mem, batch_size=params.batch_size, device=self.device)
+        if new_memory is None:
+            return steer_cmd, None
+        return steer_cmd, TensorDict(new_memory, batch_size=params.batch_size, device=self.device)
+
+    def _plant_params(self, params, t_s):
+        """Dynamics channel: the parameters the plant sees at ``t_s`` (the controller keeps ``params``)."""
+        kinds = [c for c in self.perturbations if c.channel == "dynamics"]
+        if not kinds:
+            return params
+        plant_params = params.clone()
+        for c in kinds:
+            p = self._kind_params(params, c.kind)
+            c.apply(plant_params, p, weight(p, t_s))
+        return plant_params
 
     # ------------------------------------------------------------------ helpers
     def _done_entries(self, terminated: torch.Tensor, truncated: torch.Tensor) -> dict:
@@ -230,14 +302,8 @@ class TrackEnv(EnvBase):
             "done": (terminated | truncated).unsqueeze(-1),
         }
 
-    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
-        """Everything a controller sees, computed from the plant state.
-
-        Returns the observation TensorDict and the track half widths (left, right) at the car's s.
-        """
-        B = self.batch_size[0]
-        o = self.plant.observe(state, params)
-        x, y, psi = o["x_m"], o["y_m"], o["heading_rad"]
+    def _geometry(self, x, y, psi, params, prev_s) -> dict:
+        """Frenet coordinates of CW, the front axle and the four wheels of cars at (x, y, psi)."""
         c, s_ = torch.cos(psi), torch.sin(psi)
         half_l = 0.5 * params.get("wheelbase_m")
         half_tf = 0.5 * params.get("track_front_m")
@@ -258,56 +324,77 @@ class TrackEnv(EnvBase):
         s_all = torch.cat([s_cw.unsqueeze(-1), s_o], dim=-1)
         d_all = torch.cat([d_cw.unsqueeze(-1), d_o], dim=-1)
         ref_heading = torch.cat([h_cw.unsqueeze(-1), h_o], dim=-1)
-
-        # Unwrapped progress: the change of s is taken modulo the lap (|ds| << L per step).
         half_lap = 0.5 * self.lap_length_m
-        ds = torch.remainder(s_cw - prev_s + half_lap, self.lap_length_m) - half_lap
-        progress = progress_prev + ds
+        ds_w = torch.remainder(s_all[:, 2:] - s_cw.unsqueeze(-1) + half_lap, self.lap_length_m) - half_lap
+        return {"pts": pts, "s_cw": s_cw, "d_cw": d_cw, "d_front": d_all[:, 1], "ref_heading": ref_heading,
+                "wheels_sd": torch.stack([ds_w, d_all[:, 2:] - d_cw.unsqueeze(-1)], dim=-1),
+                "at_s": self.track.sample(s_cw)}
 
-        # Observation channel: noisy pose for the controller only (metrics use the true d).
-        noise_xy = params.get("pose_noise_std_m")
-        noise_psi = params.get("heading_noise_std_rad")
-        if bool((noise_xy > 0).any() or (noise_psi > 0).any()):
-            g = torch.randn((B, 3), generator=self._generator, dtype=self.dtype).to(self.device)
-            obs_pose = torch.stack([x + noise_xy * g[:, 0], y + noise_xy * g[:, 1], psi + noise_psi * g[:, 2]], -1)
-        else:
-            obs_pose = torch.stack([x, y, psi], dim=-1)
-
-        steer_applied = o["steer_rad"]
+    def _seen(self, x, y, psi, speed, steer_applied, g) -> dict:
+        """The observed keys of ``MEASURED_KEYS`` for a car at (x, y, psi, speed) with geometry ``g``."""
         wheel_heading = psi.unsqueeze(-1) + torch.stack(
             [steer_applied, steer_applied, torch.zeros_like(psi), torch.zeros_like(psi)], dim=-1)
-        ds_w = torch.remainder(s_all[:, 2:] - s_cw.unsqueeze(-1) + half_lap, self.lap_length_m) - half_lap
-        wheels_sd = torch.stack([ds_w, d_all[:, 2:] - d_cw.unsqueeze(-1)], dim=-1)
-        at_s = self.track.sample(s_cw)
+        return {
+            "pose": torch.stack([x, y, psi], dim=-1),
+            "speed_m_s": speed,
+            "wheels_xy_m": g["pts"][:, 2:],
+            "wheels_heading_rad": wheel_heading,
+            "wheels_sd_m": g["wheels_sd"],
+            "frenet_s_m": g["s_cw"],
+            "lateral_error_m": g["d_cw"],
+            "heading_error_rad": wrap_angle(psi - g["ref_heading"][:, 0]),
+            "front_lateral_error_m": g["d_front"],
+            "front_heading_error_rad": wrap_angle(psi - g["ref_heading"][:, 1]),
+            "curvature_1_m": g["at_s"]["curvature_1_m"],
+            "ref_speed_m_s": self.reference.speed(g["s_cw"]),
+        }
 
-        obs = TensorDict(
-            {
-                "pose": obs_pose,
-                "speed_m_s": o["speed_m_s"],
-                "yaw_rate_rad_s": o["yaw_rate_rad_s"],
-                "steer_applied_rad": steer_applied,
-                "prev_steer_cmd_rad": steer_cmd,
-                "wheels_xy_m": pts[:, 2:],
-                "wheels_heading_rad": wheel_heading,
-                "wheels_sd_m": wheels_sd,
-                "frenet_s_m": s_cw,
-                "lateral_error_m": d_cw,
-                "heading_error_rad": wrap_angle(psi - ref_heading[:, 0]),
-                "front_lateral_error_m": d_all[:, 1],
-                "front_heading_error_rad": wrap_angle(psi - ref_heading[:, 1]),
-                "curvature_1_m": at_s["curvature_1_m"],
-                "ref_speed_m_s": self.reference.speed(s_cw),
-                "ref_window": self.reference.window(progress, self.horizon),
-                "desired": self.reference.desired_point(progress),
-                "progress_s_m": progress,
-                "t_s": t,
-                "step_count": steps,
-                "terminated_reason": torch.zeros(B, dtype=torch.int64, device=self.device),
-                "lap_completed": torch.zeros(B, 1, dtype=torch.bool, device=self.device),
-                "plant_state": state,
-                "params": params,
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
-        return obs, (at_s["width_left_m"], at_s["width_right_m"])
+    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
+        """Everything a controller sees, computed from the plant state (and, where an observation
+        perturbation acts, from the measured pose and speed); the true values under ``truth``.
+
+        Returns the observation TensorDict and the track half widths (left, right) at the car's s.
+        """
+        B = self.batch_size[0]
+        t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
+        o = self.plant.observe(state, self._plant_params(params, t_perturb))
+        x, y, psi = o["x_m"], o["y_m"], o["heading_rad"]
+        g = self._geometry(x, y, psi, params, prev_s)
+        true = self._seen(x, y, psi, o["speed_m_s"], o["steer_rad"], g)
+        # Unwrapped progress: the change of s is taken modulo the lap (|ds| << L per step).
+        half_lap = 0.5 * self.lap_length_m
+        ds = torch.remainder(g["s_cw"] - prev_s + half_lap, self.lap_length_m) - half_lap
+        progress = progress_prev + ds
+
+        seen, weights = true, {}
+        measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
+        for c in self.perturbations:
+            p = self._kind_params(params, c.kind)
+            weights[c.kind] = weight(p, t_perturb)
+            if c.channel == "observation":
+                measured = c.apply(measured, p, weights[c.kind], self._generator)
+        if any(c.channel == "observation" for c in self.perturbations):
+            gm = self._geometry(measured["x_m"], measured["y_m"], measured["heading_rad"], params, g["s_cw"])
+            seen = {**true, **self._seen(measured["x_m"], measured["y_m"], measured["heading_rad"],
+                                         measured["speed_m_s"], o["steer_rad"], gm)}
+
+        data = {
+            **seen,
+            "yaw_rate_rad_s": o["yaw_rate_rad_s"],
+            "steer_applied_rad": o["steer_rad"],
+            "prev_steer_cmd_rad": steer_cmd,
+            "ref_window": self.reference.window(progress, self.horizon),
+            "desired": self.reference.desired_point(progress),
+            "progress_s_m": progress,
+            "t_s": t,
+            "step_count": steps,
+            "terminated_reason": torch.zeros(B, dtype=torch.int64, device=self.device),
+            "lap_completed": torch.zeros(B, 1, dtype=torch.bool, device=self.device),
+            "plant_state": state,
+            "truth": TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device),
+            "params": params,
+        }
+        if weights:
+            data["perturb_weight"] = TensorDict(weights, batch_size=self.batch_size, device=self.device)
+        obs = TensorDict(data, batch_size=self.batch_size, device=self.device)
+        return obs, (g["at_s"]["width_left_m"], g["at_s"]["width_right_m"])

@@ -42,11 +42,6 @@ class PlantConfig:
 
 
 @dataclass
-class PerturbConfig:
-    name: str = "none"  # a name of envs.perturbations.PERTURBATIONS
-
-
-@dataclass
 class PIDConfig:
     kp: float = in_range(0.5, "[0, 1000]")
     ki: float = in_range(0.1, "[0, 1000]")
@@ -127,7 +122,9 @@ class Config:
     track: TrackConfig = MISSING
     vehicle: VehicleConfig = MISSING
     plant: PlantConfig = MISSING
-    perturb: PerturbConfig = MISSING
+    # perturbations (envs/perturbations): a kind's settings at the top (perturb=friction
+    # perturb.scale=0.6) and / or preset entries by name (perturb=[D1,D2]); checked by envs.run_checks
+    perturb: Dict[str, Any] = field(default_factory=dict)
     run: RunConfig = MISSING
     logger: LoggerConfig = MISSING
     reference: SpeedProfileConfig = field(default_factory=SpeedProfileConfig)
@@ -195,7 +192,6 @@ def register_configs() -> None:
     cs.store(group="track", name="schema_track", node=TrackConfig)
     cs.store(group="vehicle", name="schema_vehicle", node=VehicleConfig)
     cs.store(group="plant", name="schema_plant", node=PlantConfig)
-    cs.store(group="perturb", name="schema_perturb", node=PerturbConfig)
     cs.store(group="run", name="schema_run", node=RunConfig)
     cs.store(group="logger", name="schema_logger", node=LoggerConfig)
     for name, schema in CONTROLLER_SCHEMAS.items():

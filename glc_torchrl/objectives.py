@@ -21,7 +21,7 @@ fixed (one code path for ``vmap`` and ``torch.compile``) and a NaN never reaches
 
 - ``GVMLoss``: e_m = X_{k+1} - X_hat_{k+1}, X = (x, y, theta, v), the heading component wrapped to
   (-pi, pi]. The GVM gets the COMMANDED steer (``steer_cmd_rad``, clipped to 1 rad as the env
-  does): the env adds D1's ``params.steer_offset_rad`` after the policy, and the GVM must learn its
+  does): the env adds D1's steering offset (``envs/perturbations``) after the policy, and the GVM must learn its
   effect; it never reads that key.
 - ``GLCLoss``: delta_k = GLC(G_c at k) (``GraphLateralController.command``); X_hat_{k+H} = GVM
   rollout from X_k with delta_k and the measured throttle/brake held (``horizon_steps`` H);

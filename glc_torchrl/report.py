@@ -95,6 +95,20 @@ def record_from_results(results: Mapping[str, Any], *, job_dir: str | os.PathLik
     }
 
 
+def _perturb_label(perturb: Any) -> str:
+    """A failed job's perturbation label from its raw config (the run writes the same in its
+    results: preset entries joined by '+', or the kind at the top)."""
+    if isinstance(perturb, str):
+        return perturb
+    if not isinstance(perturb, Mapping):
+        return "none"
+    if isinstance(perturb.get("name"), str):  # a config written before perturbations had kinds
+        return perturb["name"]
+    names = ([str(perturb["kind"])] if "kind" in perturb else []) + [
+        str(k) for k, v in perturb.items() if isinstance(v, Mapping) and v]
+    return "+".join(names) or "none"
+
+
 def failed_record(config: Mapping[str, Any], *, job_dir: str | os.PathLike | None = None,
                   overrides: Sequence[str] | None = None, mtime: float = 0.0) -> dict:
     """A job that left its Hydra config but no results.json (it raised, or was killed); ``error``
@@ -104,7 +118,7 @@ def failed_record(config: Mapping[str, Any], *, job_dir: str | os.PathLike | Non
     return {
         "error": error,
         "track": _track_label(_get(config, "track", "name"), config.get("track")),
-        "controller": _get(config, "controller", "name"), "perturb": _get(config, "perturb", "name"),
+        "controller": _get(config, "controller", "name"), "perturb": (fail or {}).get("perturb") or _perturb_label(config.get("perturb")),
         "vehicle": _get(config, "vehicle", "name"), "plant": _get(config, "plant", "name"),
         "status": "failed", "results": None, "config": dict(config),
         "job_dir": str(job_dir) if job_dir is not None else None, "trace_csv": None,

@@ -74,12 +74,14 @@ def check_fresh_dir(path: str | os.PathLike, *, hydra_dir_counts: bool = False) 
 
 
 def write_trace_csv(path: str | os.PathLike, columns: Mapping[str, np.ndarray]) -> None:
-    """Columns of equal length -> CSV with TRACE_COLUMNS order; ``segment`` is 'straight'/'turn'."""
+    """Columns of equal length -> CSV with TRACE_COLUMNS order, then the perturbations' weights
+    ``perturb_<kind>`` (0 inactive .. 1 fully on) where the run has any; ``segment`` is 'straight'/'turn'."""
     n = len(columns["t"])
-    arrays = [np.asarray(columns[c]) for c in TRACE_COLUMNS]
+    names = [*TRACE_COLUMNS, *sorted(c for c in columns if c.startswith("perturb_"))]
+    arrays = [np.asarray(columns[c]) for c in names]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(TRACE_COLUMNS)
+        w.writerow(names)
         for i in range(n):
             w.writerow([_fmt(a[i]) for a in arrays])
 

@@ -90,10 +90,8 @@ class VehicleParams:
             raise ValueError(f"{self.name}: lf_m + lr_m ({self.lf_m + self.lr_m}) != wheelbase_m ({self.wheelbase_m})")
 
 
-#: Float fields, in order: the keys of the parameter TensorDict (plus ``steer_offset_rad``).
+#: Float fields, in order: the keys of the parameter TensorDict.
 PARAM_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(VehicleParams) if f.name != "name")
-#: Keys ``make_params`` adds that are not vehicle properties (edited by perturbations, read by the env).
-EXTRA_PARAM_KEYS: tuple[str, ...] = ("steer_offset_rad",)
 
 #: Valid range of each VehicleParams field (interval notation, glc_torchrl.validation.Range): what a
 #: ``vehicle.overrides`` value must satisfy. Wide physical bounds: they refuse nonsense (a negative
@@ -301,8 +299,7 @@ def make_params(vehicle: VehicleParams | str | Sequence[VehicleParams | str], ba
 
     ``vehicle``: one car for every row, or a sequence of cars assigned to rows cyclically (so a
     batch can hold several cars side by side; ``len(vehicle)`` need not divide ``batch_size``).
-    Keys: ``PARAM_KEYS`` plus ``steer_offset_rad`` (= 0; the D1 perturbation edits it, the env
-    adds it to the steer command).
+    Keys: ``PARAM_KEYS`` (perturbations add their own sub-TensorDict, ``envs/perturbations``).
     """
     if isinstance(vehicle, (VehicleParams, str)):
         vehicles = [vehicle]
@@ -315,6 +312,4 @@ def make_params(vehicle: VehicleParams | str | Sequence[VehicleParams | str], ba
     table = torch.tensor([[getattr(v, k) for k in PARAM_KEYS] for v in rows], dtype=dtype,
                          device=device).reshape(batch_size, len(PARAM_KEYS))
     data = {k: table[:, i].contiguous() for i, k in enumerate(PARAM_KEYS)}
-    for k in EXTRA_PARAM_KEYS:
-        data[k] = torch.zeros(batch_size, dtype=dtype, device=device)
     return TensorDict(data, batch_size=[batch_size], device=device)

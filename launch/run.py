@@ -35,6 +35,7 @@ import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
 from envs.builders import (  # noqa: E402
     make_env, make_perturbed_params, make_plant, make_policy, make_reference, make_track, make_vehicle,
 )
+from envs.perturbations import from_config, label_of, resolve_name  # noqa: E402
 from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
 from envs.track_env import TERMINATION_REASONS  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
@@ -115,7 +116,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
                              f"{cfg.run.batch_size}; leave batch_size at 1 (or equal)")
         params = make_perturbed_params(vehicle, row_perturbs, len(row_perturbs))
     else:
-        params = make_perturbed_params(vehicle, cfg.perturb.name, cfg.run.batch_size)
+        params = make_perturbed_params(vehicle, cfg.perturb, cfg.run.batch_size)
     env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
     policy = TimedModule(make_policy(cfg.controller, env,
                                      nominal_params=make_perturbed_params(vehicle, "none", 1),
@@ -133,7 +134,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
         reset_at_each_iter=False, auto_register_policy_transforms=False,
     )
     mcap = _open_mcap(cfg, out, track) if cfg.logger.mcap else None
-    recorder = _Recorder(B)
+    recorder = _Recorder(B, [c.kind for c in env.perturbations])
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
     t_start = time.perf_counter()
@@ -200,11 +201,13 @@ class _Recorder:
     """Keeps each env row's steps up to its first done; logs row 0 to MCAP as it comes."""
 
     KEYS_ROOT = ("steer_cmd_rad", "throttle", "brake")
-    KEYS_NEXT = ("t_s", "frenet_s_m", "pose", "speed_m_s", "steer_applied_rad", "lateral_error_m",
-                 "heading_error_rad", "curvature_1_m", "desired", "terminated_reason", "done")
+    #: the true pose and errors (an observation perturbation changes only what the controller sees)
+    KEYS_TRUTH = ("frenet_s_m", "pose", "speed_m_s", "lateral_error_m", "heading_error_rad", "curvature_1_m")
+    KEYS_NEXT = ("t_s", "steer_applied_rad", "desired", "terminated_reason", "done")
 
-    def __init__(self, batch: int):
+    def __init__(self, batch: int, perturbation_kinds: list[str] = ()):
         self.batch = batch
+        self.kinds = list(perturbation_kinds)  # their weights w(t) per step: trace columns perturb_<kind>
         self.chunks: list[dict[str, np.ndarray]] = []
         self.length = np.full(batch, -1, dtype=np.int64)  # steps kept per row (-1: not done yet)
         self.steps_seen = 0
@@ -218,6 +221,8 @@ class _Recorder:
         chunk = {k: td.get(k).detach().cpu().numpy() for k in self.KEYS_ROOT}
         nxt = td.get("next")
         chunk.update({k: nxt.get(k).detach().cpu().numpy() for k in self.KEYS_NEXT})
+        chunk.update({k: nxt.get(("truth", k)).detach().cpu().numpy() for k in self.KEYS_TRUTH})
+        chunk.update({f"perturb_{k}": nxt.get(("perturb_weight", k)).detach().cpu().numpy() for k in self.kinds})
         T = chunk["t_s"].shape[1]
         done = chunk["done"].reshape(self.batch, T)
         for i in range(self.batch):
@@ -243,7 +248,8 @@ class _Recorder:
             "heading": cat["pose"][:, 2], "v": cat["speed_m_s"], "steer_cmd": cat["steer_cmd_rad"],
             "steer_applied": cat["steer_applied_rad"], "throttle": cat["throttle"], "brake": cat["brake"],
             "lateral_error_m": cat["lateral_error_m"], "curvature": cat["curvature_1_m"],
-            "segment": np.where(is_turn, "turn", "straight"), "_is_turn": is_turn,
+            "segment": np.where(is_turn, "turn", "straight"),
+            **{f"perturb_{k}": cat[f"perturb_{k}"] for k in self.kinds}, "_is_turn": is_turn,
             "_reason": int(cat["terminated_reason"][-1]) if n > 0 else 0,
             "_done": bool(self.length[row] >= 0),
         }
@@ -260,7 +266,8 @@ def _log_step(mcap, chunk, row: int, t: int) -> None:
                   "throttle": float(chunk["throttle"][row, t]), "brake": float(chunk["brake"][row, t])},
         errors={"lateral_error_m": float(chunk["lateral_error_m"][row, t]),
                 "heading_error_rad": float(chunk["heading_error_rad"][row, t])},
-        extra={"speed_m_s": float(chunk["speed_m_s"][row, t]), "s_m": float(chunk["frenet_s_m"][row, t])},
+        extra={"speed_m_s": float(chunk["speed_m_s"][row, t]), "s_m": float(chunk["frenet_s_m"][row, t]),
+               **{k: float(v[row, t]) for k, v in chunk.items() if k.startswith("perturb_")}},
     )
 
 
@@ -295,7 +302,8 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
         "reference_lap_time_s": reference.reference_lap_time_s,
     }
     return {
-        "track": cfg.track.name, "controller": cfg.controller.name, "perturb": cfg.perturb.name,
+        "track": cfg.track.name, "controller": cfg.controller.name, "perturb": label_of(cfg.perturb),
+        "perturbations": [q.describe() for q in from_config(cfg.perturb)],
         "vehicle": cfg.vehicle.name, "plant": cfg.plant.name, "seed": int(cfg.run.seed), "steps": steps,
         "lap_completed": lap_completed, "terminated_reason": reason, "metrics": metrics,
         "timing": {"policy_ms_p50": pol["p50"], "policy_ms_p99": pol["p99"], "wall_s": wall_s,
@@ -318,6 +326,7 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, e
         cell = _results(cfg, env, trace, policy, wall_s, interrupt is not None or error is not None, reference)
         _mark_end(cell, trace, interrupt, error)
         cell["perturb"] = str(name)
+        cell["perturbations"] = [q.describe() for q in resolve_name(str(name))]
         _merge_run_stats(cell, policy)
         rows = (cell.get("gvm") or {}).get("rows")
         if isinstance(rows, list) and len(rows) == len(names):
@@ -367,7 +376,7 @@ def _open_mcap(cfg, out: Path, track):
     from glc_torchrl.logging import McapRunLogger
 
     meta = {k: str(v) for k, v in {"track": cfg.track.name, "controller": cfg.controller.name,
-                                    "perturb": cfg.perturb.name, "vehicle": cfg.vehicle.name,
+                                    "perturb": label_of(cfg.perturb), "vehicle": cfg.vehicle.name,
                                     "plant": cfg.plant.name, "seed": cfg.run.seed}.items()}
     return McapRunLogger(out / "run.mcap", track_xy_m=track.xy_m.numpy(),
                          track_width_left_m=track.width_left_m.numpy(),
@@ -383,7 +392,7 @@ class _progress:
     def __init__(self, cfg, total: int):
         self.enabled = bool(cfg.run.progress)
         self.total = max(1, int(total))
-        self.desc = f"{cfg.controller.name} {cfg.track.name} {cfg.perturb.name}"
+        self.desc = f"{cfg.controller.name} {cfg.track.name} {label_of(cfg.perturb)}"
         self.bar = None
         self.done = 0
         self.next_line = self.LINE_EVERY_PERCENT

@@ -7,7 +7,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 import glc_torchrl.config  # noqa: F401
-from envs.perturbations import PERTURBATIONS
+from envs.perturbations import KINDS, option_names, preset_names
 from envs.plants import PLANTS
 from glc_torchrl.tracks import TRACK_NAMES
 from glc_torchrl.vehicles import VEHICLES
@@ -28,14 +28,15 @@ def test_groups_match_registries():
     assert set(TRACK_NAMES) <= set(options("track"))
     assert set(options("vehicle")) == set(VEHICLES)
     assert set(options("plant")) == set(PLANTS)
-    assert set(options("perturb")) == set(PERTURBATIONS)
+    assert set(options("perturb")) == set(preset_names())
+    assert not set(preset_names()) & set(KINDS)  # a kind is an option of its own (ConfigStore)
 
 
 @pytest.mark.parametrize("group", ["controller", "track", "vehicle", "plant", "perturb", "run", "logger"])
 def test_every_option_composes_and_builds(group, tracks_dir):
     from envs import builders
 
-    for opt in options(group):
+    for opt in (option_names() if group == "perturb" else options(group)):
         overrides = [f"{group}={opt}"] + (["track.path=/nonexistent.geojson"] if opt == "file" else [])
         cfg = _compose(overrides)
         assert cfg[group] is not None
@@ -47,7 +48,8 @@ def test_every_option_composes_and_builds(group, tracks_dir):
         elif group == "plant":
             builders.make_plant(cfg.plant)
         elif group == "perturb":
-            builders.make_perturbed_params(builders.make_vehicle(cfg.vehicle), cfg.perturb.name, 2)
+            params = builders.make_perturbed_params(builders.make_vehicle(cfg.vehicle), cfg.perturb, 2)
+            assert (opt == "none") == ("perturb" not in params.keys())
 
 
 def test_typo_is_an_error():

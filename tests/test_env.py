@@ -5,7 +5,6 @@ import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from envs.builders import make_perturbed_params
-from envs.perturbations import PERTURBATIONS, PerturbationError, apply_perturbations, get_perturbation
 from envs.plants import make_plant
 from envs.track_env import LAP_COMPLETED, NON_FINITE, OFF_TRACK, TrackEnv
 from glc_torchrl.controllers import compose, make_pid, make_stanley
@@ -95,31 +94,3 @@ def test_off_track_terminates(stadium_track):
             break
         td = nxt
     assert reason == OFF_TRACK
-
-
-def test_perturbation_registry_and_mixed_batch():
-    assert {"none", "D1", "D1neg", "D2"} <= set(PERTURBATIONS)
-    assert get_perturbation("D1").channel == "action"
-    assert get_perturbation("D2").channel == "dynamics"
-    assert get_perturbation("pose_noise").channel == "observation"
-    with pytest.raises(PerturbationError, match="unknown perturbation 'D3'.*D1"):
-        get_perturbation("D3")
-    params = make_perturbed_params(get_vehicle("tesla_model3"), "none", 3)
-    mu0 = float(params["mu"][0])
-    apply_perturbations(params, ["none", "D1", "D2"])
-    assert params["steer_offset_rad"].tolist() == pytest.approx([0.0, math.radians(2.5), 0.0])
-    assert params["mu"].tolist() == pytest.approx([mu0, mu0, 0.5 * mu0])
-
-
-def test_d1_offset_reaches_the_plant(stadium_track):
-    env = _env(stadium_track, "kinematic", 2)
-    td = env.reset()
-    td["params", "steer_offset_rad"][1] = math.radians(2.5)
-    td.update({"steer_cmd_rad": torch.zeros(2, dtype=torch.float64),
-               "throttle": torch.zeros(2, dtype=torch.float64), "brake": torch.zeros(2, dtype=torch.float64)})
-    for _ in range(10):
-        td = env.step(td)["next"].update({"steer_cmd_rad": torch.zeros(2, dtype=torch.float64),
-                                           "throttle": torch.zeros(2, dtype=torch.float64),
-                                           "brake": torch.zeros(2, dtype=torch.float64)})
-    assert abs(float(td["steer_applied_rad"][0])) < 1e-9
-    assert float(td["steer_applied_rad"][1]) == pytest.approx(math.radians(2.5), abs=1e-3)

@@ -17,6 +17,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
 import glc_torchrl.config  # noqa: F401  (registers the structured configs)
+from envs.perturbations import label_of
 from conftest import stadium_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def test_experiment_composes_and_expands(name):
         cells = set()
         for job in jobs:  # each job composes, and together they are exactly the matrix
             c = compose("config", overrides=[f"+experiment={name}", *job])
-            cells.add((c.controller.name, c.perturb.name, c.vehicle.name, c.track.name))
+            cells.add((c.controller.name, label_of(c.perturb), c.vehicle.name, c.track.name))
     assert cells == {(*k, t) for k in EXPECTED[name] for t in TRACKS}
 
 
@@ -72,7 +73,7 @@ def test_subdir_names_vehicle():
     with initialize_config_dir(config_dir=CONF, version_base=None):
         cfg = compose("config", overrides=["vehicle=toyota_prius"], return_hydra_config=True)
     subdir = OmegaConf.to_container(cfg.hydra.sweep, resolve=False)["subdir"]
-    assert "${vehicle.name}" in subdir and "${controller.name}" in subdir and "${perturb.name}" in subdir
+    assert "${vehicle.name}" in subdir and "${controller.name}" in subdir and "${perturb_dirname:${perturb}}" in subdir
 
 
 @pytest.mark.parametrize("launcher,module,target", [

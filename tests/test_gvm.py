@@ -81,7 +81,7 @@ def test_same_seed_same_weights_and_float32():
 
 
 def test_gvm_loss_batch_shapes_and_ignores_steer_offset(stadium_track):
-    ro = _stream(stadium_track, steps=10, batch=2)  # [2, 10]
+    ro = _stream(stadium_track, steps=10, batch=2, perturb="D1")  # [2, 10]
     torch.manual_seed(0)
     loss = GVMLoss(GraphVehicleModel(), 0.1)
     a = loss(ro)
@@ -89,7 +89,8 @@ def test_gvm_loss_batch_shapes_and_ignores_steer_offset(stadium_track):
     assert_close_across_paths(a["loss_gvm"], b["loss_gvm"], steps=6, dtype=torch.float32, msg="loss_gvm")
     assert int(a["num_valid"]) == 20
     shifted = ro.clone()
-    shifted["params", "steer_offset_rad"] = shifted["params", "steer_offset_rad"] + 0.3
+    key = ("params", "perturb", "steer_offset", "offset_rad")
+    shifted[key] = shifted[key] + 0.3
     assert torch.equal(loss(shifted)["loss_gvm"], a["loss_gvm"])  # the GVM never reads the offset
     bad = ro.clone()
     bad["next", "pose"][0, 3, 0] = float("nan")

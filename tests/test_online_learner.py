@@ -15,6 +15,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from envs.builders import make_perturbed_params
+from envs.perturbations.steer_offset import SteerOffset
 from envs.plants import make_plant
 from envs.track_env import TrackEnv
 from glc_torchrl.controllers import compose, make_pid
@@ -48,8 +49,8 @@ GRAD_STAGES = 3 * LOSS_STAGES
 
 
 def _env(track, rows, plant="kinematic", **kw):
-    params = make_perturbed_params(get_vehicle("tesla_model3"), "none", len(rows))
-    params.set_("steer_offset_rad", torch.tensor([OFFSETS[r] for r in rows], dtype=torch.float64))
+    offsets = [[SteerOffset(offset_deg=math.degrees(OFFSETS[r]))] if OFFSETS[r] else [] for r in rows]
+    params = make_perturbed_params(get_vehicle("tesla_model3"), offsets, len(rows))
     return TrackEnv(track, build_reference(track), make_plant(plant), params, seed=0, start_s_m=20.0, **kw)
 
 

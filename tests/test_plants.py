@@ -19,7 +19,6 @@ from glc_torchrl.models.bicycle import (
     throttle_to_accel,
 )
 from glc_torchrl.vehicles import (
-    EXTRA_PARAM_KEYS,
     PARAM_KEYS,
     VEHICLES,
     get_vehicle,
@@ -98,12 +97,12 @@ def test_with_overrides():
 def test_make_params_several_vehicles():
     td = make_params(["tesla_model3", get_vehicle("bmw_320i"), "ford_mustang"], 5)
     assert td.batch_size == torch.Size([5])
-    for k in (*PARAM_KEYS, *EXTRA_PARAM_KEYS):
+    assert set(td.keys()) == set(PARAM_KEYS)
+    for k in PARAM_KEYS:
         assert td[k].shape == (5,) and td[k].dtype == F64
     masses = td["mass_kg"].tolist()
     assert masses == [1845.0, pytest.approx(get_vehicle("bmw_320i").mass_kg), 1395.0, 1845.0,
                       pytest.approx(get_vehicle("bmw_320i").mass_kg)]
-    assert torch.all(td["steer_offset_rad"] == 0)
     assert make_params("tesla_model3", 3, dtype=torch.float32)["mu"].dtype == torch.float32
 
 

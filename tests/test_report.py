@@ -232,3 +232,12 @@ def test_callback_writes_report_at_exit_when_the_sweep_failed(sweep):
         atexit.unregister(cb._write)
     md = (sweep / "report.md").read_text()
     assert "did not end normally" in md and "1 failed jobs" in md
+
+
+def test_a_failed_jobs_perturbation_label_from_its_raw_config():
+    from glc_torchrl.report import _perturb_label
+
+    assert _perturb_label({}) == "none" and _perturb_label({"none": {}}) == "none"
+    assert _perturb_label({"D1": {"kind": "steer_offset", "offset_deg": 2.5}, "D2": {"kind": "friction"}}) == "D1+D2"
+    assert _perturb_label({"kind": "friction", "scale": 0.6, "D1": {"kind": "steer_offset"}}) == "friction+D1"
+    assert _perturb_label({"name": "D2"}) == "D2"  # a sweep folder written before perturbation kinds

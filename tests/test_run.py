@@ -41,7 +41,10 @@ def test_run_writes_results_trace_and_mcap(tmp_path, tracks_dir):
     assert res["metrics"]["overall"]["rmse_m"] == pytest.approx(m["overall"]["rmse_m"])
 
     trace = pd.read_csv(tmp_path / "trace.csv")
-    assert tuple(trace.columns) == TRACE_COLUMNS and len(trace) == 120
+    assert tuple(trace.columns) == (*TRACE_COLUMNS, "perturb_steer_offset") and len(trace) == 120
+    assert set(trace["perturb_steer_offset"]) == {1.0}  # D1 acts from the start
+    assert on_disk["perturb"] == "D1" and on_disk["perturbations"] == [
+        {"kind": "steer_offset", "channel": "action", "offset_deg": 2.5, "onset_s": 0.0, "ramp_s": 0.0, "end_s": None}]
     assert set(trace["segment"]) <= {"straight", "turn"}
     assert trace["lateral_error_m"].abs().max() == pytest.approx(m["overall"]["mle_m"], rel=1e-4)
 
@@ -82,7 +85,9 @@ def test_cli_as_the_user_types_it(tmp_path, tracks_dir):
     (["track.name=monza"], "unknown track 'monza'"),
     (["vehicle.name=batmobile"], "batmobile"),
     (["plant.name=carla"], "carla"),
-    (["perturb.name=D9"], "D9"),
+    (["perturb=D9"], "perturb/D9"),
+    (["perturb=friction", "+perturb.scael=0.6"], "unknown setting(s) 'scael'"),
+    (["perturb=friction", "perturb.scale=9"], "scale = 9.0 is out of range"),
     (["controller=pid_only"], "Could not find 'controller/pid_only'"),
     (["controller.name=pid_only"], "unknown controller 'pid_only'"),
     (["track=file", "track.path=/nonexistent/circuit.geojson"], "/nonexistent/circuit.geojson"),
@@ -115,18 +120,27 @@ def test_multirun(tmp_path, tracks_dir, launcher):
 
 
 def test_non_finite_state_ends_run_with_reason_and_keeps_outputs(tmp_path, tracks_dir):
-    from envs.perturbations import PERTURBATIONS, Perturbation, register_perturbation
+    from dataclasses import dataclass
+
+    from envs.perturbations import KINDS, Perturbation, register
     from launch.run import run
 
-    def poison(params, mask):  # a broken parameter set: the plant state turns NaN on the first step
-        params.set_("mass_kg", params.get("mass_kg").masked_fill(mask, float("nan")))
+    @register
+    @dataclass(frozen=True)
+    class NanMass(Perturbation):  # a broken plant: its state turns NaN on the first step
+        kind = "test_nan_mass"
+        channel = "dynamics"
+        plant_keys = ("mass_kg",)
 
-    register_perturbation(Perturbation("test_nan_mass", "dynamics", "test only", poison))
+        @staticmethod
+        def apply(plant_params, p, w):
+            plant_params.set_("mass_kg", plant_params.get("mass_kg").masked_fill(w > 0, float("nan")))
+
     try:
-        cfg = _cfg(["track=kyalami", "run.max_steps=50", "run.progress=false", "perturb.name=test_nan_mass"])
+        cfg = _cfg(["track=kyalami", "run.max_steps=50", "run.progress=false", "+perturb.kind=test_nan_mass"])
         res = run(cfg, tmp_path)
     finally:
-        PERTURBATIONS.pop("test_nan_mass")
+        KINDS.pop("test_nan_mass")
     assert res["terminated_reason"] == "non_finite" and not res["lap_completed"]
     assert json.loads((tmp_path / "results.json").read_text())["terminated_reason"] == "non_finite"
     assert (tmp_path / "trace.csv").exists() and (tmp_path / "run.mcap").exists()

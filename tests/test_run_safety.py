@@ -29,7 +29,7 @@ CONF = ROOT / "conf"
 #: config section -> (schema, overrides that select it)
 SECTIONS = {
     "track": (config.TrackConfig, []), "vehicle": (config.VehicleConfig, []), "plant": (config.PlantConfig, []),
-    "perturb": (config.PerturbConfig, []), "run": (config.RunConfig, []), "logger": (config.LoggerConfig, []),
+    "run": (config.RunConfig, []), "logger": (config.LoggerConfig, []),  # perturb: tests/test_perturbations.py
     "reference": (SpeedProfileConfig, []), "env": (config.EnvConfig, []),
     **{f"controller[{name}]": (schema, [f"controller={name}"]) for name, schema in config.CONTROLLER_SCHEMAS.items()},
 }
@@ -102,27 +102,32 @@ def test_vehicle_overrides_are_range_checked_and_the_documented_syntax_works():
 
 
 def test_perturbation_the_plant_cannot_feel_is_refused():
-    from envs.perturbations import PerturbationError, check_applies
+    from envs.perturbations import PerturbationError, check_applies, resolve_name
     from envs.plants import PLANTS, plant_class
 
-    with pytest.raises(ConfigValueError, match="perturb=D2 .* plant=kinematic"):
+    with pytest.raises(ConfigValueError, match="perturb friction.* plant=kinematic"):
         check_run_config(_compose(["perturb=D2", "plant=kinematic"]))
     with pytest.raises(ConfigValueError, match="plant=kinematic"):
         check_run_config(_compose(["run.row_perturbs=[none,D1,D2]", "plant=kinematic"]))
-    for plant in PLANTS:  # D1 (action channel) and pose noise (observation) act in the env: every plant
-        check_applies(["none", "D1", "D1neg", "pose_noise"], plant, plant_class(plant).param_keys)
+    def named(*names):
+        return [q for n in names for q in resolve_name(n)]
+
+    for plant in PLANTS:  # action and observation channels act in the env: every plant
+        check_applies(named("none", "D1", "D1neg", "pose_noise", "actuator_delay", "steer_rate_limit",
+                            "sensor_bias", "mass"), plant, plant_class(plant).param_keys)
     for plant in ("dynamic", "commonroad_mb"):
-        check_applies("D2", plant, plant_class(plant).param_keys)
-    with pytest.raises(PerturbationError):
-        check_applies("D2", "kinematic", plant_class("kinematic").param_keys)
+        check_applies(named("D2", "friction", "mass"), plant, plant_class(plant).param_keys)
+    with pytest.raises(PerturbationError, match="friction"):
+        check_applies(named("D2"), "kinematic", plant_class("kinematic").param_keys)
 
 
 def test_a_list_for_a_one_option_group_is_refused_but_a_sweep_is_not():
     from envs.run_checks import group_list_errors
 
-    assert group_list_errors(["perturb=D1,D2", "track=kyalami", "run.row_perturbs=[none,D1]", "+experiment=paper"]) == []
-    errors = group_list_errors(["perturb=[D1,D2]", "vehicle=[tesla_model3,toyota_prius]"])
-    assert len(errors) == 2 and "-m perturb=D1,D2" in errors[0] and "vehicle group" in errors[1]
+    assert group_list_errors(["perturb=D1,D2", "track=kyalami", "run.row_perturbs=[none,D1]", "+experiment=paper",
+                              "perturb=[D1,D2]", "perturb=[friction,D1]"]) == []
+    errors = group_list_errors(["perturb=[friction,mass]", "vehicle=[tesla_model3,toyota_prius]"])
+    assert len(errors) == 2 and "friction and mass" in errors[0] and "vehicle group" in errors[1]
 
 
 def test_reference_refuses_a_lap_too_slow_to_allocate(stadium_track):
@@ -151,7 +156,8 @@ def _cli(args, cwd, tracks_dir, **kw):
     (["track=file", "track.path={folder}"], "is a folder"),
     (["+vehicle.overrides.mass_kg=-1"], "vehicle.overrides.mass_kg = -1.0 is out of range: must be in [100, 50000]"),
     (["perturb=D2", "plant=kinematic"], "has no effect on plant=kinematic"),
-    (["perturb=[D1,D2]"], "perturb=[D1,D2]: the perturb group takes one option"),  # Hydra would keep D2 alone
+    (["perturb=[friction,mass]"], "friction and mass are perturbation kinds"),  # they would share perturb.*
+    (["perturb=friction", "perturb.scale=0"], "perturbation friction: scale = 0.0 is out of range"),
 ])
 def test_cli_refuses_bad_values_in_one_line_before_writing_anything(tmp_path, tracks_dir, args, needle):
     out = tmp_path / "out"
@@ -309,7 +315,7 @@ def test_progress_off_a_terminal_is_a_line_every_ten_percent(capsys):
     from launch.run import _progress
 
     cfg = SimpleNamespace(run=SimpleNamespace(progress=True), controller=SimpleNamespace(name="stanley"),
-                          track=SimpleNamespace(name="kyalami"), perturb=SimpleNamespace(name="none"))
+                          track=SimpleNamespace(name="kyalami"), perturb={})
     with _progress(cfg, total=4526) as bar:  # pytest's captured stderr is not a terminal
         for _ in range(227):
             bar.update(20)

@@ -1,4 +1,4 @@
-defaults:
-  - schema_perturb
-  - _self_
-name: D2
+# @package perturb.D2
+# The paper's D2: tire-road friction halved from the start.
+kind: friction
+scale: 0.5

@@ -1,4 +1,2 @@
-defaults:
-  - schema_perturb
-  - _self_
-name: none
+# @package perturb.none
+# No perturbation (the empty preset: combines with anything to nothing).

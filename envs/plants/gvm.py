@@ -13,7 +13,7 @@ the current observation TensorDict. Not in the ``PLANTS`` registry: it is built 
 
 State ``[B, 6]``: x_m, y_m, heading_rad, speed_m_s (the GVM's X), yaw_rate_rad_s (the heading change
 of the last step / dt) and steer_rad (the last applied command, clipped to 1 rad as ``GVMLoss`` does).
-The GVM runs without gradient; the steering offset of D1 (``params.steer_offset_rad``, added by
+The GVM runs without gradient; the steering offset of D1 (``envs/perturbations/steer_offset.py``, added by
 the env to the action) reaches it as part of the steer, so pre-train at nominal parameters.
 """
 from __future__ import annotations

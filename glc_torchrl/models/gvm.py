@@ -38,7 +38,7 @@ from glc_torchrl.models.graphs import GVM_NODE_ORDER, GVM_SPEC
 
 __all__ = ["GraphVehicleModel", "make_mlp", "BICYCLE_PARAM_KEYS"]
 
-#: parameter keys the bicycle prior reads (``td["params", k]``); never ``steer_offset_rad``
+#: parameter keys the bicycle prior reads (``td["params", k]``); never a perturbation's (``td["params", "perturb"]``)
 BICYCLE_PARAM_KEYS = ("wheelbase_m", "mass_kg", "drag_coef", "frontal_area_m2", "max_brake_decel_m_s2")
 
 
