@@ -6,13 +6,15 @@ that launch scripts read as a list of ``make_*`` calls.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from itertools import product
 from typing import Any, Callable
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from envs.perturbations import apply_perturbations, rows_from_spec
+from envs.perturbations import apply_perturbations, dirname_of, label_of, rows_from_spec
 from envs.plants import make_plant as _make_plant_by_name
 from envs.plants.base import Plant
 from envs.track_env import TrackEnv
@@ -57,13 +59,82 @@ def make_perturbed_params(vehicle: VehicleParams, perturb, batch_size: int) -> T
     return apply_perturbations(params, rows)
 
 
-def make_env(track: Track, reference: ReferenceTrajectory, plant: Plant, params: TensorDictBase, cfg_env,
-             *, max_steps: int | None, seed: int) -> TrackEnv:
+@dataclass(frozen=True)
+class RowCell:
+    """One row of a batched run: its track, vehicle and perturbation (a name, or the run's node)."""
+
+    track: str
+    vehicle: str
+    perturb: Any
+
+    @property
+    def perturb_label(self) -> str:
+        return label_of(self.perturb)
+
+    def dirname(self, i: int) -> str:
+        return f"{i}_{self.track}_{dirname_of(self.perturb)}_{self.vehicle}"
+
+
+def row_cells(cfg) -> list[RowCell]:
+    """The cells of ``run.rows`` (their product: tracks, then vehicles, then perturbations; an empty
+    list takes the run's own option); [] when the run is not batched."""
+    rows = cfg.run.get("rows") or {}
+    tracks, vehicles, perturbs = (list(rows.get(k) or []) for k in ("track", "vehicle", "perturb"))
+    if not (tracks or vehicles or perturbs):
+        return []
+    if tracks and cfg.track.get("path"):
+        raise ValueError("run.rows.track takes track names; drop track.path (a track file is one run's track)")
+    return [RowCell(str(t), str(v), str(p) if perturbs else cfg.perturb)
+            for t, v, p in product(tracks or [cfg.track.name], vehicles or [cfg.vehicle.name], perturbs or [None])]
+
+
+@dataclass
+class World:
+    """What the env of a run is made of: its tracks and references, each row's track, vehicle and
+    perturbations in ``params``; ``cells`` in batched mode (else [])."""
+
+    tracks: list[Track]
+    references: list[ReferenceTrajectory]
+    row_track: list[int]
+    params: TensorDictBase
+    vehicles: list[VehicleParams]
+    cells: list[RowCell]
+
+    def reference_of(self, row: int) -> ReferenceTrajectory:
+        return self.references[self.row_track[row]]
+
+
+def make_world(cfg) -> World:
+    """Tracks, references and the [B] parameters of ``cfg``: one track, vehicle and perturbation for
+    ``run.batch_size`` rows, or the cells of ``run.rows`` (one row each)."""
+    from omegaconf import OmegaConf
+
+    cells = row_cells(cfg)
+    if cells and int(cfg.run.batch_size) not in (1, len(cells)):
+        raise ValueError(f"run.rows makes {len(cells)} cells but run.batch_size is {cfg.run.batch_size}; "
+                         "leave batch_size at 1 (or equal)")
+    names = list(dict.fromkeys(c.track for c in cells)) if cells else [None]
+    tracks = [make_track(cfg.track if n is None else OmegaConf.merge(cfg.track, {"name": n})) for n in names]
+    references = [make_reference(t, cfg.reference, cfg.env.dt_s) for t in tracks]
+    if not cells:
+        vehicle = make_vehicle(cfg.vehicle)
+        B = int(cfg.run.batch_size)
+        return World(tracks, references, [0] * B, make_perturbed_params(vehicle, cfg.perturb, B), [vehicle] * B, [])
+    by_name = {n: make_vehicle(OmegaConf.merge(cfg.vehicle, {"name": n})) for n in dict.fromkeys(c.vehicle for c in cells)}
+    vehicles = [by_name[c.vehicle] for c in cells]
+    params = apply_perturbations(make_params(vehicles, len(cells), dtype=torch.float64),
+                                 [rows_from_spec(c.perturb, 1)[0] for c in cells])
+    return World(tracks, references, [names.index(c.track) for c in cells], params, vehicles, cells)
+
+
+def make_env(track: Track | list[Track], reference: ReferenceTrajectory | list[ReferenceTrajectory], plant: Plant,
+             params: TensorDictBase, cfg_env, *, max_steps: int | None, seed: int,
+             row_track: list[int] | None = None) -> TrackEnv:
     return TrackEnv(
         track, reference, plant, params,
         dt_s=cfg_env.dt_s, horizon=cfg_env.horizon, off_track_margin_m=cfg_env.off_track_margin_m,
         max_steps=max_steps, laps=cfg_env.laps, initial_speed_m_s=cfg_env.initial_speed_m_s,
-        start_s_m=cfg_env.start_s_m, seed=seed,
+        start_s_m=cfg_env.start_s_m, seed=seed, row_track=row_track,
     )
 
 

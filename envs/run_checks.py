@@ -43,7 +43,12 @@ def _combination_errors(cfg: Any) -> list[str]:
         if problem:
             errors.append(f"track.path = {str(track.path)!r}: {problem}")
     plant = str(cfg.plant.name) if cfg.get("plant") is not None else None
-    names = list(cfg.run.get("row_perturbs") or []) if cfg.get("run") is not None else []
+    rows = (cfg.run.get("rows") or {}) if cfg.get("run") is not None else {}
+    names = list(rows.get("perturb") or [])
+    controller = cfg.get("controller")
+    if controller is not None and str(controller.get("name")) == "glc" and len(set(rows.get("vehicle") or [])) > 1:
+        errors.append(f"run.rows.vehicle = {list(rows.vehicle)}: controller=glc takes rows of one vehicle (its "
+                      "pre-trained checkpoint is the vehicle's); one job per vehicle")
     try:
         perturbations = [q for n in names for q in resolve_name(str(n))] if names else from_config(cfg.get("perturb"))
     except PerturbationError as e:

@@ -1,4 +1,4 @@
-"""TorchRL env: a batch of B cars on one track, each following the time-parameterised reference.
+"""TorchRL env: a batch of B cars, each on its track, each following its time-parameterised reference.
 
 The env is stateless in TorchRL's sense: everything a step needs (plant state, unwrapped progress,
 step count, the previous command, the physical parameters ``params``) travels in the TensorDict,
@@ -7,6 +7,8 @@ See ARCHITECTURE.md for the key contract and the data flow of one step.
 """
 
 from __future__ import annotations
+
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -36,11 +38,12 @@ MEASURED_KEYS = ("pose", "speed_m_s", "wheels_xy_m", "wheels_heading_rad", "whee
 
 
 class TrackEnv(EnvBase):
-    """B cars on ``track`` driven by a ``plant``, observed in the paper's terms.
+    """B cars on their tracks driven by a ``plant``, observed in the paper's terms.
 
     Args:
-        track: the closed centre line.
-        reference: the time-parameterised reference (``glc_torchrl.reference.build_reference``).
+        track: the closed centre line, or several (a mixed batch: ``row_track`` says whose each row is).
+        reference: the time-parameterised reference (``glc_torchrl.reference.build_reference``), one
+            per track.
         plant: a plant of ``envs.plants`` (kinematic, dynamic, commonroad_mb).
         params: parameter TensorDict with batch [B] (``glc_torchrl.vehicles.make_params``, then
             perturbations applied); reset rows start from these unless the reset TensorDict
@@ -52,6 +55,7 @@ class TrackEnv(EnvBase):
         laps: laps to complete before ``lap_completed``.
         initial_speed_m_s: start speed; None starts at the reference speed (a flying start).
         start_s_m: arc length of the start.
+        row_track: [B] index into ``track`` of each row (several tracks; default: all rows on the first).
     """
 
     batch_locked = True
@@ -72,12 +76,24 @@ class TrackEnv(EnvBase):
         start_s_m: float = 0.0,
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        row_track: Sequence[int] | None = None,
     ):
         if params.batch_dims != 1:
             raise ValueError(f"params must have batch_size [B], got {tuple(params.batch_size)}")
         super().__init__(device=device, batch_size=params.batch_size)
-        self.track = track
-        self.reference = reference
+        self.tracks = list(track) if isinstance(track, (list, tuple)) else [track]
+        self.references = list(reference) if isinstance(reference, (list, tuple)) else [reference]
+        if len(self.references) != len(self.tracks):
+            raise ValueError(f"got {len(self.tracks)} tracks and {len(self.references)} references; one each")
+        B = params.batch_size[0]
+        rows = torch.zeros(B, dtype=torch.int64) if row_track is None else torch.as_tensor(list(row_track), dtype=torch.int64)
+        if rows.shape != (B,) or (B and (int(rows.min()) < 0 or int(rows.max()) >= len(self.tracks))):
+            raise ValueError(f"row_track must give each of the {B} rows an index into the {len(self.tracks)} tracks, "
+                             f"got {list(row_track) if row_track is not None else None}")
+        #: [B] the track of each row; rows of one track are stepped together (``_by_track``)
+        self.row_track = rows.to(device)
+        self._groups = [(i, torch.nonzero(rows == i).reshape(-1).to(device)) for i in range(len(self.tracks))
+                        if bool((rows == i).any())]
         self.plant = plant
         self.dtype = torch.float64
         self.default_params = params.clone().to(self.device)
@@ -87,9 +103,11 @@ class TrackEnv(EnvBase):
         self.horizon = int(horizon)
         self.off_track_margin_m = float(off_track_margin_m)
         self.laps = int(laps)
-        self.lap_length_m = float(track.length_m)
+        #: [B] lap length of each row's track (m)
+        self.lap_length_m = torch.tensor([self.tracks[int(i)].length_m for i in rows], dtype=self.dtype, device=device)
+        slowest = max(self.references[i].reference_lap_time_s for i, _ in self._groups) if self._groups else 0.0
         self.max_steps = int(max_steps) if max_steps is not None else int(
-            3 * reference.reference_lap_time_s * self.laps / self.dt_s) + 100
+            3 * slowest * self.laps / self.dt_s) + 100
         self.initial_speed_m_s = initial_speed_m_s
         self.start_s_m = float(start_s_m)
         self._memory_template = self._initial_memory(self.default_params)
@@ -179,10 +197,10 @@ class TrackEnv(EnvBase):
         else:
             params = self.default_params.clone()
         s0 = torch.full((B,), self.start_s_m, dtype=self.dtype, device=self.device)
-        ref = self.track.sample(s0)
-        pose = torch.stack([ref["x_m"], ref["y_m"], ref["heading_rad"]], dim=-1)
+        start = self._by_track(lambda track, ref, s: {**track.sample(s), "v": ref.speed(s)}, s0)
+        pose = torch.stack([start["x_m"], start["y_m"], start["heading_rad"]], dim=-1)
         if self.initial_speed_m_s is None:
-            speed = self.reference.speed(s0)
+            speed = start["v"]
         else:
             speed = torch.full((B,), float(self.initial_speed_m_s), dtype=self.dtype, device=self.device)
         zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
@@ -302,8 +320,24 @@ class TrackEnv(EnvBase):
             "done": (terminated | truncated).unsqueeze(-1),
         }
 
+    def _by_track(self, fn: Callable, *rows: torch.Tensor) -> dict:
+        """``fn(track, reference, *rows)`` (a dict of row-first tensors) for every row on its own track:
+        one call for the rows of each track, merged back into batch order."""
+        if len(self._groups) == 1:
+            i, _ = self._groups[0]
+            return fn(self.tracks[i], self.references[i], *rows)
+        out: dict = {}
+        for i, idx in self._groups:
+            part = fn(self.tracks[i], self.references[i], *[r.index_select(0, idx) for r in rows])
+            for k, v in part.items():
+                if k not in out:
+                    out[k] = v.new_empty((self.batch_size[0], *v.shape[1:]))
+                out[k].index_copy_(0, idx, v)
+        return out
+
     def _geometry(self, x, y, psi, params, prev_s) -> dict:
-        """Frenet coordinates of CW, the front axle and the four wheels of cars at (x, y, psi)."""
+        """Frenet coordinates of CW, the front axle and the four wheels of cars at (x, y, psi), each
+        on its row's track, and what the track and the reference say at CW's s."""
         c, s_ = torch.cos(psi), torch.sin(psi)
         half_l = 0.5 * params.get("wheelbase_m")
         half_tf = 0.5 * params.get("track_front_m")
@@ -314,21 +348,32 @@ class TrackEnv(EnvBase):
         px = x.unsqueeze(-1) + lon * c.unsqueeze(-1) - lat * s_.unsqueeze(-1)
         py = y.unsqueeze(-1) + lon * s_.unsqueeze(-1) + lat * c.unsqueeze(-1)
         pts = torch.stack([px, py], dim=-1)  # [B, 6, 2]
+        g = self._by_track(self._project, pts, x, y, prev_s)
+        half_lap = 0.5 * self.lap_length_m.unsqueeze(-1)
+        ds_w = torch.remainder(g["s_w"] - g["s_cw"].unsqueeze(-1) + half_lap, 2 * half_lap) - half_lap
+        g["wheels_sd"] = torch.stack([ds_w, g["d_w"] - g["d_cw"].unsqueeze(-1)], dim=-1)
+        g["pts"] = pts
+        return g
+
+    @staticmethod
+    def _project(track: Track, reference: ReferenceTrajectory, pts, x, y, prev_s) -> dict:
         # CW is searched in a window around its last s (a car moves a few metres per step); the
         # other five points are rigid offsets of CW, so their foot points lie next to
         # s_cw + (offset . path tangent) and only need the exact local projection.
-        s_cw, d_cw, h_cw = project(self.track, pts[:, 0], prev_s, window_m=15.0)
+        s_cw, d_cw, h_cw = project(track, pts[:, 0], prev_s, window_m=15.0)
         along = (pts[:, 1:, 0] - x.unsqueeze(-1)) * torch.cos(h_cw).unsqueeze(-1) \
             + (pts[:, 1:, 1] - y.unsqueeze(-1)) * torch.sin(h_cw).unsqueeze(-1)
-        s_o, d_o, h_o = project_near(self.track, pts[:, 1:], s_cw.unsqueeze(-1) + along)
-        s_all = torch.cat([s_cw.unsqueeze(-1), s_o], dim=-1)
-        d_all = torch.cat([d_cw.unsqueeze(-1), d_o], dim=-1)
-        ref_heading = torch.cat([h_cw.unsqueeze(-1), h_o], dim=-1)
-        half_lap = 0.5 * self.lap_length_m
-        ds_w = torch.remainder(s_all[:, 2:] - s_cw.unsqueeze(-1) + half_lap, self.lap_length_m) - half_lap
-        return {"pts": pts, "s_cw": s_cw, "d_cw": d_cw, "d_front": d_all[:, 1], "ref_heading": ref_heading,
-                "wheels_sd": torch.stack([ds_w, d_all[:, 2:] - d_cw.unsqueeze(-1)], dim=-1),
-                "at_s": self.track.sample(s_cw)}
+        s_o, d_o, h_o = project_near(track, pts[:, 1:], s_cw.unsqueeze(-1) + along)
+        at_s = track.sample(s_cw)
+        return {"s_cw": s_cw, "d_cw": d_cw, "d_front": d_o[:, 0], "s_w": s_o[:, 1:], "d_w": d_o[:, 1:],
+                "ref_heading": torch.cat([h_cw.unsqueeze(-1), h_o[:, :1]], dim=-1),
+                "curvature_1_m": at_s["curvature_1_m"], "width_left_m": at_s["width_left_m"],
+                "width_right_m": at_s["width_right_m"], "ref_speed_m_s": reference.speed(s_cw)}
+
+    def _reference_ahead(self, progress: torch.Tensor) -> dict:
+        horizon = self.horizon
+        return self._by_track(lambda track, ref, p: {"ref_window": ref.window(p, horizon),
+                                                     "desired": ref.desired_point(p)}, progress)
 
     def _seen(self, x, y, psi, speed, steer_applied, g) -> dict:
         """The observed keys of ``MEASURED_KEYS`` for a car at (x, y, psi, speed) with geometry ``g``."""
@@ -345,8 +390,8 @@ class TrackEnv(EnvBase):
             "heading_error_rad": wrap_angle(psi - g["ref_heading"][:, 0]),
             "front_lateral_error_m": g["d_front"],
             "front_heading_error_rad": wrap_angle(psi - g["ref_heading"][:, 1]),
-            "curvature_1_m": g["at_s"]["curvature_1_m"],
-            "ref_speed_m_s": self.reference.speed(g["s_cw"]),
+            "curvature_1_m": g["curvature_1_m"],
+            "ref_speed_m_s": g["ref_speed_m_s"],
         }
 
     def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
@@ -383,8 +428,7 @@ class TrackEnv(EnvBase):
             "yaw_rate_rad_s": o["yaw_rate_rad_s"],
             "steer_applied_rad": o["steer_rad"],
             "prev_steer_cmd_rad": steer_cmd,
-            "ref_window": self.reference.window(progress, self.horizon),
-            "desired": self.reference.desired_point(progress),
+            **self._reference_ahead(progress),
             "progress_s_m": progress,
             "t_s": t,
             "step_count": steps,
@@ -397,4 +441,4 @@ class TrackEnv(EnvBase):
         if weights:
             data["perturb_weight"] = TensorDict(weights, batch_size=self.batch_size, device=self.device)
         obs = TensorDict(data, batch_size=self.batch_size, device=self.device)
-        return obs, (g["at_s"]["width_left_m"], g["at_s"]["width_right_m"])
+        return obs, (g["width_left_m"], g["width_right_m"])

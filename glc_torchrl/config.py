@@ -95,13 +95,22 @@ class EnvConfig:
 
 
 @dataclass
+class RowsConfig:
+    """Batched mode: the product of these lists runs as the rows of one env in one process, each row
+    a cell with its own results in ``rows/<i>_<track>_<perturb>_<vehicle>/`` (online learners keep
+    one learner per row). An empty list takes the run's own option (``track=``, ``vehicle=``, ``perturb=``)."""
+
+    track: List[str] = field(default_factory=list)  # track names (glc_torchrl.tracks.TRACK_NAMES)
+    vehicle: List[str] = field(default_factory=list)  # vehicle names; controller=glc takes one
+    perturb: List[str] = field(default_factory=list)  # perturbation presets or kinds (their defaults)
+
+
+@dataclass
 class RunConfig:
     seed: int = in_range(0, "[0, 4294967295]")
     max_steps: Optional[int] = in_range(None, "[1, 10000000]")  # None: three reference lap times
     batch_size: int = in_range(1, "[1, 65536]")  # envs in the batch (identical conditions unless a sweep says otherwise)
-    # batched mode: one env row per perturbation name (e.g. [none, D1, D2]), each row a cell with its
-    # own results in rows/<i>_<name>/ (controllers with online learners keep one learner per row)
-    row_perturbs: Optional[List[str]] = None
+    rows: RowsConfig = field(default_factory=RowsConfig)
     # Collector frames per env per iteration: more amortises the Collector's per-iteration cost;
     # online learners that update after every step set 1.
     steps_per_batch: int = in_range(20, "[1, 100000]")

@@ -709,7 +709,7 @@ def collect_records(folder: str | os.PathLike, *, skip: Iterable[str | os.PathLi
                                            overrides=overrides if isinstance(overrides, list) else None,
                                            mtime=path.stat().st_mtime))
         seen_dirs.add(job.resolve())
-        if job.parent.name == "rows":  # a cell of a batched job (run.row_perturbs): the job ran
+        if job.parent.name == "rows":  # a cell of a batched job (run.rows): the job ran
             seen_dirs.add(job.parent.parent.resolve())
     for cfg_path in sorted(root.rglob(".hydra/config.yaml")):
         job = cfg_path.parent.parent

@@ -32,10 +32,8 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
-from envs.builders import (  # noqa: E402
-    make_env, make_perturbed_params, make_plant, make_policy, make_reference, make_track, make_vehicle,
-)
-from envs.perturbations import from_config, label_of, resolve_name  # noqa: E402
+from envs.builders import make_env, make_perturbed_params, make_plant, make_policy, make_world  # noqa: E402
+from envs.perturbations import from_config, label_of  # noqa: E402
 from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
 from envs.track_env import TERMINATION_REASONS  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
@@ -105,22 +103,13 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     torch.manual_seed(cfg.run.seed)
     torch.set_num_threads(max(1, int(cfg.run.num_threads)))
 
-    track = make_track(cfg.track)
-    reference = make_reference(track, cfg.reference, cfg.env.dt_s)
-    vehicle = make_vehicle(cfg.vehicle)
+    world = make_world(cfg)  # tracks, references, rows (batched mode: the cells of run.rows)
     plant = make_plant(cfg.plant)
-    row_perturbs = list(cfg.run.row_perturbs or [])
-    if row_perturbs:  # batched mode: one cell per env row, all in this process
-        if int(cfg.run.batch_size) not in (1, len(row_perturbs)):
-            raise ValueError(f"run.row_perturbs has {len(row_perturbs)} names but run.batch_size is "
-                             f"{cfg.run.batch_size}; leave batch_size at 1 (or equal)")
-        params = make_perturbed_params(vehicle, row_perturbs, len(row_perturbs))
-    else:
-        params = make_perturbed_params(vehicle, cfg.perturb, cfg.run.batch_size)
-    env = make_env(track, reference, plant, params, cfg.env, max_steps=cfg.run.max_steps, seed=cfg.run.seed)
+    env = make_env(world.tracks, world.references, plant, world.params, cfg.env, max_steps=cfg.run.max_steps,
+                   seed=cfg.run.seed, row_track=world.row_track)
     policy = TimedModule(make_policy(cfg.controller, env,
-                                     nominal_params=make_perturbed_params(vehicle, "none", 1),
-                                     vehicle_name=cfg.vehicle.name))
+                                     nominal_params=make_perturbed_params(world.vehicles[0], "none", 1),
+                                     vehicle_name=world.cells[0].vehicle if world.cells else cfg.vehicle.name))
     learners = [m for m in policy.modules() if callable(getattr(m, "online_update", None))]
 
     from torchrl.collectors import Collector
@@ -133,7 +122,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
         env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
         reset_at_each_iter=False, auto_register_policy_transforms=False,
     )
-    mcap = _open_mcap(cfg, out, track) if cfg.logger.mcap else None
+    # streamed as the lap runs; a batched run writes each row's run.mcap at the end instead
+    mcap = _open_mcap(cfg, out, world.tracks[0]) if cfg.logger.mcap and not world.cells else None
     recorder = _Recorder(B, [c.kind for c in env.perturbations])
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
@@ -141,7 +131,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     with _SignalGuard() as guard:
         try:
             try:
-                with _progress(cfg, reference.lap_waypoints) as bar:
+                with _progress(cfg, max(r.lap_waypoints for r in world.references)) as bar:
                     for batch in collector:
                         for learner in learners:  # the GVM then the GLC learn from this transition
                             learner.online_update(batch)
@@ -163,23 +153,22 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
             if mcap is not None:
                 mcap.close()
         wall_s = time.perf_counter() - t_start
-        results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, reference, row_perturbs)
+        results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world)
     if error is not None:
         raise error
     return results
 
 
-def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, reference, row_perturbs) -> dict:
+def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world) -> dict:
     interrupted = interrupt is not None or error is not None
     trace = recorder.trace(row=0)
-    results = _results(cfg, env, trace, policy, wall_s, interrupted, reference)
+    results = _results(cfg, env, trace, policy, wall_s, interrupted, world.reference_of(0))
     _mark_end(results, trace, interrupt, error)
     _merge_run_stats(results, policy)
     if env.batch_size[0] > 1:
         results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(env.batch_size[0])]
-    if row_perturbs:
-        return _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupt, error, reference, results,
-                                row_perturbs)
+    if world.cells:
+        return _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, results)
     if cfg.logger.trace_csv:
         write_trace_csv(out / "trace.csv", trace)
     if cfg.logger.results_json:
@@ -235,6 +224,16 @@ class _Recorder:
         self.chunks.append(chunk)
         self.steps_seen += T
         return T
+
+    def log_row(self, mcap, row: int) -> None:
+        """Row ``row``'s kept steps into ``mcap`` (a batched run's per-row MCAP, written at the end)."""
+        seen = 0
+        limit = self.length[row] if self.length[row] >= 0 else self.steps_seen
+        for chunk in self.chunks:
+            T = chunk["t_s"].shape[1]
+            for t in range(max(0, min(T, limit - seen))):
+                _log_step(mcap, chunk, row, t)
+            seen += T
 
     def trace(self, row: int) -> dict[str, np.ndarray]:
         if not self.chunks:
@@ -314,31 +313,41 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
     }
 
 
-def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, reference, results,
-                     names) -> dict:
-    """Batched mode: row i is the cell (controller, track, ``names[i]``, vehicle, plant); its
-    results.json and trace.csv go to ``rows/<i>_<name>/`` as a one-job-per-cell run would write them
-    (per-row learner statistics where the policy reports them under ``gvm.rows``). The job's
-    results.json is not written (the report reads the rows); ``batch_index.json`` lists them."""
+def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results) -> dict:
+    """Batched mode: row i is the cell (controller, its track, perturbation and vehicle, plant); its
+    results.json and trace.csv go to ``rows/<i>_<track>_<perturb>_<vehicle>/`` as a one-job-per-cell
+    run would write them (per-row learner statistics where the policy reports them under
+    ``gvm.rows``). The job's results.json is not written (the report reads the rows);
+    ``batch_index.json`` lists them."""
     index, cells = [], []
-    for i, name in enumerate(names):
+    n = len(world.cells)
+    for i, c in enumerate(world.cells):
         trace = recorder.trace(row=i)
-        cell = _results(cfg, env, trace, policy, wall_s, interrupt is not None or error is not None, reference)
+        cell = _results(cfg, env, trace, policy, wall_s, interrupt is not None or error is not None,
+                        world.reference_of(i))
         _mark_end(cell, trace, interrupt, error)
-        cell["perturb"] = str(name)
-        cell["perturbations"] = [q.describe() for q in resolve_name(str(name))]
+        cell.update(track=c.track, vehicle=c.vehicle, perturb=c.perturb_label,
+                    perturbations=[q.describe() for q in from_config(c.perturb)])
         _merge_run_stats(cell, policy)
         rows = (cell.get("gvm") or {}).get("rows")
-        if isinstance(rows, list) and len(rows) == len(names):
+        if isinstance(rows, list) and len(rows) == n:
             cell["gvm"] = {**{k: v for k, v in cell["gvm"].items() if k != "rows"}, **rows[i]}
-        cell["batched"] = {"row": i, "rows": len(names), "job_wall_s": wall_s}
-        row_dir = out / "rows" / f"{i}_{name}"
+        cell["batched"] = {"row": i, "rows": n, "job_wall_s": wall_s}
+        row_dir = out / "rows" / c.dirname(i)
         row_dir.mkdir(parents=True, exist_ok=True)
         if cfg.logger.trace_csv:
             write_trace_csv(row_dir / "trace.csv", trace)
+        if cfg.logger.mcap:
+            mcap = _open_mcap(cfg, row_dir, world.tracks[world.row_track[i]],
+                              {"track": c.track, "vehicle": c.vehicle, "perturb": c.perturb_label})
+            try:
+                recorder.log_row(mcap, i)
+            finally:
+                mcap.close()
         write_results_json(row_dir / "results.json", cell)
         cells.append(cell)
-        index.append({"row": i, "perturb": str(name), "dir": str(row_dir.relative_to(out)),
+        index.append({"row": i, "track": c.track, "vehicle": c.vehicle, "perturb": c.perturb_label,
+                      "dir": str(row_dir.relative_to(out)),
                       "terminated_reason": cell["terminated_reason"]})
     write_results_json(out / "batch_index.json", {"rows": index, "wall_s": wall_s,
                                                   "terminated_reason": results["terminated_reason"]})
@@ -372,12 +381,12 @@ def _version(pkg: str) -> str | None:
         return None
 
 
-def _open_mcap(cfg, out: Path, track):
+def _open_mcap(cfg, out: Path, track, labels: dict | None = None):
     from glc_torchrl.logging import McapRunLogger
 
     meta = {k: str(v) for k, v in {"track": cfg.track.name, "controller": cfg.controller.name,
                                     "perturb": label_of(cfg.perturb), "vehicle": cfg.vehicle.name,
-                                    "plant": cfg.plant.name, "seed": cfg.run.seed}.items()}
+                                    "plant": cfg.plant.name, "seed": cfg.run.seed, **(labels or {})}.items()}
     return McapRunLogger(out / "run.mcap", track_xy_m=track.xy_m.numpy(),
                          track_width_left_m=track.width_left_m.numpy(),
                          track_width_right_m=track.width_right_m.numpy(), metadata=meta)

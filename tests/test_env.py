@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
@@ -94,3 +95,28 @@ def test_off_track_terminates(stadium_track):
             break
         td = nxt
     assert reason == OFF_TRACK
+
+
+def test_rows_on_two_tracks_equal_their_own_envs(stadium_track):
+    """A mixed batch: rows 0 and 2 on the stadium, row 1 on a smaller one; each row drives as in an
+    env of its own track (to the rounding rule: other batch sizes)."""
+    from conftest import stadium_arrays
+    from glc_torchrl.tracks import Track
+    from numerics import assert_close_across_paths
+
+    xy, heading, kappa, length = stadium_arrays(straight_m=80.0, radius_m=25.0)
+    w = np.full(len(heading), 5.0)
+    small = Track.from_arrays("small", xy, heading, kappa, w, w, length_m=length, source="test:small")
+    tracks, refs = [stadium_track, small], [build_reference(stadium_track), build_reference(small)]
+    params = make_perturbed_params(get_vehicle("tesla_model3"), ["none", "D1", "D1"], 3)
+    mixed = TrackEnv(tracks, refs, make_plant("dynamic"), params, seed=0, start_s_m=20.0, row_track=[0, 1, 0])
+    check_env_specs(mixed, seed=0)
+    assert mixed.lap_length_m.tolist() == [stadium_track.length_m, small.length_m, stadium_track.length_m]
+    ro = _drive(mixed, 80)
+    for track, ref, rows in ((stadium_track, refs[0], [0, 2]), (small, refs[1], [1])):
+        own = TrackEnv(track, ref, make_plant("dynamic"), params[rows].clone(), seed=0, start_s_m=20.0)
+        alone = _drive(own, 80)
+        for key in ("lateral_error_m", "progress_s_m", "wheels_sd_m", "ref_window", "plant_state"):
+            assert_close_across_paths(ro[key][rows], alone[key], steps=80, msg=f"{track.name} {key}")
+    with pytest.raises(ValueError, match="row_track must give each of the 3 rows an index into the 2 tracks"):
+        TrackEnv(tracks, refs, make_plant("dynamic"), params, row_track=[0, 2, 0])

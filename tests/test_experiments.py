@@ -17,6 +17,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
 import glc_torchrl.config  # noqa: F401  (registers the structured configs)
+from envs.builders import row_cells
 from envs.perturbations import label_of
 from conftest import stadium_arrays
 
@@ -160,15 +161,16 @@ def test_ray_multirun(tmp_path, stadium_csv):
 
 
 def test_paper_batched_covers_the_same_cells_as_paper():
-    """experiment=paper_batched: 30 jobs whose rows (run.row_perturbs) are the 66 cells of paper."""
+    """experiment=paper_batched: 5 jobs whose rows (run.rows) are the 66 cells of paper."""
     with initialize_config_dir(config_dir=CONF, version_base=None):
         cfg = compose("config", overrides=["+experiment=paper_batched"], return_hydra_config=True)
         assert cfg.hydra.mode.name == "MULTIRUN"
         jobs = _jobs(cfg)
-        assert len(jobs) == 30
+        assert len(jobs) == 5
         cells = set()
         for job in jobs:
             c = compose("config", overrides=["+experiment=paper_batched", *job])
-            assert c.run.row_perturbs, job
-            cells |= {(c.controller.name, p, c.vehicle.name, c.track.name) for p in c.run.row_perturbs}
+            rows = row_cells(c)
+            assert rows, job
+            cells |= {(c.controller.name, r.perturb_label, r.vehicle, r.track) for r in rows}
     assert cells == {(*k, t) for k in EXPECTED["paper"] for t in TRACKS}

@@ -411,6 +411,7 @@ def _run_cfg(csv, batch, overrides=()):
             "controller.pretrain_finetune_gvm_steps=3", "controller.pretrain_closed_loop_steps=20", *overrides])
 
 
+@pytest.mark.slow  # 30 s; tests/test_run.py's batched-rows test covers rows against single runs at 60 steps
 def test_run_with_three_envs_equals_three_single_runs(tmp_path):
     """`run.batch_size=3`: three independent learners; every row's metrics are those of a B = 1 run
     with that row's condition (here all rows have the run's condition). The B = 1 run pre-trains and

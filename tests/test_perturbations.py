@@ -148,8 +148,15 @@ def test_run_checks_refuse_bad_perturbations_before_any_work():
         check_run_config(_compose(["perturb=friction", "plant=kinematic"]))
     assert "friction" in str(e.value)
     check_run_config(_compose(["perturb=mass", "plant=kinematic"]))  # the kinematic plant reads the mass
+    with pytest.raises(ConfigValueError, match=r"unknown setting\(s\) 'scael'; its settings: onset_s"):
+        check_run_config(_compose(["perturb=friction", "+perturb.scael=0.6"]))
+    with pytest.raises(ConfigValueError, match="perturb.D1: perturbation steer_offset: offset_deg = 99.0 is out"):
+        check_run_config(_compose(["perturb=[D1,D2]", "perturb.D1.offset_deg=99"]))
+    with pytest.raises(ConfigValueError, match="controller=glc takes rows of one vehicle"):
+        check_run_config(_compose(["controller=glc", "run.rows.vehicle=[tesla_model3,toyota_prius]"]))
+    check_run_config(_compose(["controller=mpc", "run.rows.vehicle=[tesla_model3,toyota_prius]"]))
     with pytest.raises(ConfigValueError, match="unknown perturbation 'D9'"):
-        check_run_config(_compose(["run.row_perturbs=[none,D9]"]))
+        check_run_config(_compose(["run.rows.perturb=[none,D9]"]))
 
 
 # ---------------------------------------------------------------------- each kind acts where it should

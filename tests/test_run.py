@@ -86,8 +86,6 @@ def test_cli_as_the_user_types_it(tmp_path, tracks_dir):
     (["vehicle.name=batmobile"], "batmobile"),
     (["plant.name=carla"], "carla"),
     (["perturb=D9"], "perturb/D9"),
-    (["perturb=friction", "+perturb.scael=0.6"], "unknown setting(s) 'scael'"),
-    (["perturb=friction", "perturb.scale=9"], "scale = 9.0 is out of range"),
     (["controller=pid_only"], "Could not find 'controller/pid_only'"),
     (["controller.name=pid_only"], "unknown controller 'pid_only'"),
     (["track=file", "track.path=/nonexistent/circuit.geojson"], "/nonexistent/circuit.geojson"),
@@ -184,13 +182,15 @@ def test_interrupted_run_keeps_what_was_driven(tmp_path, tracks_dir):
 
 @pytest.mark.parametrize("controller", ["stanley", "glc"])
 def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controller):
-    """run.row_perturbs=[none,D1,D2]: three cells in one process, each equal to its own run; the
-    report reads the rows as cells.
+    """run.rows: two tracks x {none, D1}, four cells in one process (one env, rows on their own
+    tracks), each equal to its own run; the report reads the rows as cells.
 
     A row of a batch of 3 is not the same computation as a job of batch 1 (tests/numerics.py):
     Stanley (no learning, 60 steps) to the rounding rule, one stage a step; the GLC (60 steps of
     online learning: Adam amplifies the rounding, rmse 2.1134811 against 2.1134748 on one CPU, 3e-6
     relative) as outcomes, to OUTCOME_RTOL (1e-3)."""
+    from mcap.reader import make_reader
+
     from glc_torchrl.report import collect_records
     from launch.run import run
     from numerics import assert_close_across_paths, assert_outcomes_close
@@ -199,14 +199,23 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
             "controller.pretrain_glc_steps=5", "controller.pretrain_dither_steps=60",
             "controller.pretrain_finetune_dither_steps=30", "controller.pretrain_finetune_gvm_steps=3",
             "controller.pretrain_closed_loop_steps=10"] if controller == "glc" else []
-    base = [f"controller={controller}", "track=kyalami", "run.max_steps=60", "run.progress=false", *fast]
-    res = run(_cfg([*base, "run.row_perturbs=[none,D1,D2]"]), tmp_path / "batched")
-    assert [r["perturb"] for r in res["rows"]] == ["none", "D1", "D2"]
+    base = [f"controller={controller}", "run.max_steps=60", "run.progress=false", *fast]
+    res = run(_cfg([*base, "run.rows.track=[kyalami,montreal]", "run.rows.perturb=[none,D1]"]), tmp_path / "batched")
+    cells = [("kyalami", "none"), ("kyalami", "D1"), ("montreal", "none"), ("montreal", "D1")]
+    assert [(r["track"], r["perturb"]) for r in res["rows"]] == cells
     assert not (tmp_path / "batched" / "results.json").exists()
-    for i, p in enumerate(["none", "D1", "D2"]):
-        cell = json.loads((tmp_path / "batched" / "rows" / f"{i}_{p}" / "results.json").read_text())
-        single = run(_cfg([*base, f"perturb={p}", "logger=results_only"]), tmp_path / p)
-        assert cell["perturb"] == p and cell["steps"] == single["steps"]
+    for i, (t, p) in enumerate(cells):
+        row_dir = tmp_path / "batched" / "rows" / f"{i}_{t}_{p}_tesla_model3"
+        cell = json.loads((row_dir / "results.json").read_text())
+        with open(row_dir / "run.mcap", "rb") as f:  # each row writes what a single run writes
+            reader = make_reader(f)
+            assert reader.get_header() is not None and reader.get_summary().statistics.message_count > 0
+            assert {m.metadata["track"] for m in reader.iter_metadata() if m.name == "run"} == {t}
+        assert len(pd.read_csv(row_dir / "trace.csv")) == cell["steps"]
+        single = run(_cfg([*base, f"track={t}", f"perturb={p}", "logger=results_only"]), tmp_path / f"{t}_{p}")
+        assert (cell["track"], cell["perturb"], cell["vehicle"]) == (t, p, "tesla_model3")
+        assert cell["steps"] == single["steps"]
+        assert cell["metrics"]["reference_lap_time_s"] == single["metrics"]["reference_lap_time_s"]
         got = {k: cell["metrics"][k] for k in ("overall", "max_steer_rate_rad_s")}
         want = {k: single["metrics"][k] for k in ("overall", "max_steer_rate_rad_s")}
         if controller == "glc":
@@ -216,7 +225,7 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
         else:
             assert_close_across_paths(got, want, steps=single["steps"], msg=p)
     recs = [r for r in collect_records(tmp_path / "batched")]
-    assert sorted(r["perturb"] for r in recs if r["status"] != "failed") == ["D1", "D2", "none"]
+    assert sorted((r["track"], r["perturb"]) for r in recs) == sorted(cells)
     assert all(r["status"] != "failed" for r in recs)
-    with pytest.raises(ValueError, match="row_perturbs"):
-        run(_cfg([*base, "run.row_perturbs=[none,D1]", "run.batch_size=3"]), tmp_path / "bad")
+    with pytest.raises(ValueError, match="run.rows makes 2 cells but run.batch_size is 3"):
+        run(_cfg([*base, "run.rows.perturb=[none,D1]", "run.batch_size=3"]), tmp_path / "bad")

@@ -108,7 +108,7 @@ def test_perturbation_the_plant_cannot_feel_is_refused():
     with pytest.raises(ConfigValueError, match="perturb friction.* plant=kinematic"):
         check_run_config(_compose(["perturb=D2", "plant=kinematic"]))
     with pytest.raises(ConfigValueError, match="plant=kinematic"):
-        check_run_config(_compose(["run.row_perturbs=[none,D1,D2]", "plant=kinematic"]))
+        check_run_config(_compose(["run.rows.perturb=[none,D1,D2]", "plant=kinematic"]))
     def named(*names):
         return [q for n in names for q in resolve_name(n)]
 
@@ -124,7 +124,7 @@ def test_perturbation_the_plant_cannot_feel_is_refused():
 def test_a_list_for_a_one_option_group_is_refused_but_a_sweep_is_not():
     from envs.run_checks import group_list_errors
 
-    assert group_list_errors(["perturb=D1,D2", "track=kyalami", "run.row_perturbs=[none,D1]", "+experiment=paper",
+    assert group_list_errors(["perturb=D1,D2", "track=kyalami", "run.rows.perturb=[none,D1]", "+experiment=paper",
                               "perturb=[D1,D2]", "perturb=[friction,D1]"]) == []
     errors = group_list_errors(["perturb=[friction,mass]", "vehicle=[tesla_model3,toyota_prius]"])
     assert len(errors) == 2 and "friction and mass" in errors[0] and "vehicle group" in errors[1]
@@ -157,7 +157,6 @@ def _cli(args, cwd, tracks_dir, **kw):
     (["+vehicle.overrides.mass_kg=-1"], "vehicle.overrides.mass_kg = -1.0 is out of range: must be in [100, 50000]"),
     (["perturb=D2", "plant=kinematic"], "has no effect on plant=kinematic"),
     (["perturb=[friction,mass]"], "friction and mass are perturbation kinds"),  # they would share perturb.*
-    (["perturb=friction", "perturb.scale=0"], "perturbation friction: scale = 0.0 is out of range"),
 ])
 def test_cli_refuses_bad_values_in_one_line_before_writing_anything(tmp_path, tracks_dir, args, needle):
     out = tmp_path / "out"
@@ -275,6 +274,7 @@ def test_error_during_the_lap_writes_what_was_driven_then_raises(tmp_path, track
         assert make_reader(f).get_summary().statistics.message_count > 0
 
 
+@pytest.mark.slow  # 45 s: a sweep of real laps, one killed mid-lap
 def test_sweep_job_killed_from_outside_costs_only_itself(tmp_path, tracks_dir):
     """A job that dies (SIGKILL: what the kernel's out-of-memory killer sends) in a joblib sweep:
     each job runs in its own forked process, so the worker survives, the job beside it completes

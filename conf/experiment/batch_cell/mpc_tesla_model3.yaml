@@ -1,7 +1,9 @@
 # @package _global_
-# A job of experiment=paper_batched: mpc on tesla_model3, one env row per perturbation.
+# A job of experiment=paper_batched: mpc on tesla_model3, the six tracks x {none, D1, D2} as the 18 rows of one env.
 defaults:
   - override /controller: mpc
   - override /vehicle: tesla_model3
 run:
-  row_perturbs: [none, D1, D2]
+  rows:
+    track: [montreal, sao_paulo, barcelona, kyalami, yas_marina, melbourne]
+    perturb: [none, D1, D2]
