@@ -44,7 +44,8 @@ def _jobs(cfg) -> list[list[str]]:
     return batch
 
 
-@pytest.mark.parametrize("name", sorted(EXPECTED))
+# paper (66 jobs, 20 s) is slow; its tables compose in the fast suite, and paper_batched covers its cells
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "paper" else n for n in sorted(EXPECTED)])
 def test_experiment_composes_and_expands(name):
     with initialize_config_dir(config_dir=CONF, version_base=None):
         cfg = compose("config", overrides=[f"+experiment={name}"], return_hydra_config=True)
@@ -115,6 +116,7 @@ def _sweep(tmp_path, stadium_csv, launcher_args, extra=()):
     return sweep, p
 
 
+@pytest.mark.slow  # 20 s; the report of a sweep folder is tested in tests/test_report.py
 def test_joblib_multirun_then_report(tmp_path, stadium_csv):
     sweep, p = _sweep(tmp_path, stadium_csv, ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"],
                       ["+hydra.callbacks.report._target_=glc_torchrl.report.ReportCallback",

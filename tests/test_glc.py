@@ -307,6 +307,7 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
         run(cfg, tmp_path / "c")
 
 
+@pytest.mark.slow  # 30 s: two CLI processes with pre-training
 def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
     import subprocess
     import sys

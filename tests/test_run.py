@@ -106,7 +106,7 @@ def test_unwritable_output_refused_before_run(tmp_path, tracks_dir):
     assert "Traceback" not in p.stderr
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("launcher", ["basic", pytest.param("joblib", marks=pytest.mark.slow)])  # joblib: 18 s
 def test_multirun(tmp_path, tracks_dir, launcher):
     sweep = tmp_path / "sweep"
     p = _cli(["-m", "track=kyalami", "perturb=none,D1", "run=quick", "run.max_steps=20", "logger=results_only",

@@ -168,6 +168,7 @@ def test_cli_refuses_bad_values_in_one_line_before_writing_anything(tmp_path, tr
     assert not out.exists()  # refused at composition: Hydra made no folder
 
 
+@pytest.mark.slow  # 40 s: several CLI runs and sweeps into used folders
 def test_reused_output_folder_is_refused_before_anything_is_written(tmp_path, tracks_dir):
     out = tmp_path / "out"
     base = ["track=kyalami", "run=quick", "run.max_steps=20", f"hydra.run.dir={out}"]
@@ -224,7 +225,7 @@ def test_signal_ends_run_cleanly_with_outputs_and_nonzero_exit(tmp_path, tracks_
     assert summary is not None and summary.statistics.message_count > res["steps"]
 
 
-@pytest.mark.parametrize("launcher", ["joblib", "basic"])
+@pytest.mark.parametrize("launcher", [pytest.param("joblib", marks=pytest.mark.slow), "basic"])  # joblib: 19 s
 def test_sweep_with_a_failing_job_keeps_the_others_and_names_it(tmp_path, tracks_dir, launcher):
     """Job 0 is refused (D2 on the kinematic plant), job 1 is healthy: job 1 runs and keeps its
     results.json, trace.csv and MCAP; the summary names job 0 and why; the sweep exits 1."""
