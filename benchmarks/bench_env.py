@@ -2,6 +2,7 @@
 
     python benchmarks/bench_env.py                    # kinematic and dynamic at B = 1, 64, 4096
     python benchmarks/bench_env.py --plants dynamic --batch 1 4096 --threads 1
+    python benchmarks/bench_env.py --plants dynamic --batch 1 4096 --compile   # env.compile + plant.compile
 
 Prints medians over repeats of: the whole env.step, the plant step alone, the observation alone,
 the policy alone (ms) and env-steps/s of env.step. Runs on Kyalami from GLC_TRACKS_DIR.
@@ -40,21 +41,27 @@ def main() -> None:
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 64, 4096])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--track", default="kyalami")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the observation geometry (env.compile) and the plant (plant.compile)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     track = load_track(args.track)
     ref = build_reference(track)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, track {args.track}")
-    print("| plant | B | env.step ms | env-steps/s | plant ms | observe ms | policy ms |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, track {args.track}, "
+          f"compiled: {args.compile}")
+    print("| plant | B | env.step ms | env-steps/s | plant ms | observe ms | policy ms | warm-up s |")
+    print("|---|---|---|---|---|---|---|---|")
     for plant_name in args.plants:
         for B in args.batch:
-            env = TrackEnv(track, ref, make_plant(plant_name),
-                           make_perturbed_params(get_vehicle("tesla_model3"), "none", B))
+            plant_kw = {"compile": True} if args.compile and plant_name != "commonroad_mb" else {}
+            env = TrackEnv(track, ref, make_plant(plant_name, **plant_kw),
+                           make_perturbed_params(get_vehicle("tesla_model3"), "none", B), compile_observation=args.compile)
             policy = compose(make_stanley(), make_pid())
+            t0 = time.perf_counter()
             td = policy(env.reset())
-            for _ in range(5):  # warm-up, and move off the start line
+            for _ in range(5):  # warm-up (compiling, where asked), and move off the start line
                 td = policy(step_mdp(env.step(td)))
+            warm_s = time.perf_counter() - t0
             repeats = 200 if B <= 64 else 30
             t_env = _median_ms(lambda: env.step(td.clone()), repeats)
             action = torch.stack([td["steer_cmd_rad"], td["throttle"], td["brake"]], -1)
@@ -63,7 +70,7 @@ def main() -> None:
                                                     td["step_count"], td["steer_cmd_rad"], prev_s=td["frenet_s_m"]),
                                repeats)
             t_pol = _median_ms(lambda: policy(td.clone()), repeats)
-            print(f"| {plant_name} | {B} | {t_env:.3f} | {B / t_env * 1e3:,.0f} | {t_plant:.3f} | {t_obs:.3f} | {t_pol:.3f} |")
+            print(f"| {plant_name} | {B} | {t_env:.3f} | {B / t_env * 1e3:,.0f} | {t_plant:.3f} | {t_obs:.3f} | {t_pol:.3f} | {warm_s:.1f} |")
 
 
 if __name__ == "__main__":

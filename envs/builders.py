@@ -134,7 +134,7 @@ def make_env(track: Track | list[Track], reference: ReferenceTrajectory | list[R
         track, reference, plant, params,
         dt_s=cfg_env.dt_s, horizon=cfg_env.horizon, off_track_margin_m=cfg_env.off_track_margin_m,
         max_steps=max_steps, laps=cfg_env.laps, initial_speed_m_s=cfg_env.initial_speed_m_s,
-        start_s_m=cfg_env.start_s_m, seed=seed, row_track=row_track,
+        start_s_m=cfg_env.start_s_m, seed=seed, row_track=row_track, compile_observation=bool(getattr(cfg_env, "compile", False)),
     )
 
 

@@ -56,6 +56,10 @@ class TrackEnv(EnvBase):
         initial_speed_m_s: start speed; None starts at the reference speed (a flying start).
         start_s_m: arc length of the start.
         row_track: [B] index into ``track`` of each row (several tracks; default: all rows on the first).
+        compile_observation: run the observation's geometry (Frenet projection of the car's six points, what the
+            track and the reference say there) through ``torch.compile`` (one fused kernel per track;
+            ~20 s to compile per batch size, cached by inductor across runs); the same maths eagerly
+            where compiling fails. Pays off for long runs and large batches.
     """
 
     batch_locked = True
@@ -77,6 +81,7 @@ class TrackEnv(EnvBase):
         seed: int | None = None,
         device: str | torch.device = "cpu",
         row_track: Sequence[int] | None = None,
+        compile_observation: bool = False,
     ):
         if params.batch_dims != 1:
             raise ValueError(f"params must have batch_size [B], got {tuple(params.batch_size)}")
@@ -111,6 +116,14 @@ class TrackEnv(EnvBase):
         self.initial_speed_m_s = initial_speed_m_s
         self.start_s_m = float(start_s_m)
         self._memory_template = self._initial_memory(self.default_params)
+        # (not ``compile``: EnvBase takes that keyword for torch.compile of the whole step_and_maybe_reset)
+        self.observation_compiled = bool(compile_observation)
+        #: ``_measure_math`` (eager) or its compiled version: the only place the geometry runs
+        self._measure = self._measure_math
+        if self.observation_compiled:
+            from glc_torchrl.compiling import MaybeCompiled
+
+            self._measure = MaybeCompiled(self._measure_math, self._measure_math, "env observation")
         self._make_spec()
         self._generator = torch.Generator(device="cpu")
         self._set_seed(seed)
@@ -335,16 +348,17 @@ class TrackEnv(EnvBase):
                 out[k].index_copy_(0, idx, v)
         return out
 
-    def _geometry(self, x, y, psi, params, prev_s) -> dict:
+    def _geometry(self, x, y, psi, wheelbase, track_front, track_rear, prev_s) -> dict:
         """Frenet coordinates of CW, the front axle and the four wheels of cars at (x, y, psi), each
         on its row's track, and what the track and the reference say at CW's s."""
         c, s_ = torch.cos(psi), torch.sin(psi)
-        half_l = 0.5 * params.get("wheelbase_m")
-        half_tf = 0.5 * params.get("track_front_m")
-        half_tr = 0.5 * params.get("track_rear_m")
+        half_l = 0.5 * wheelbase
+        half_tf = 0.5 * track_front
+        half_tr = 0.5 * track_rear
+        zero = torch.zeros_like(half_l)
         # Points projected together: CW, front axle, FL, FR, RL, RR.
-        lon = torch.stack([torch.zeros_like(half_l), half_l, half_l, half_l, -half_l, -half_l], dim=-1)
-        lat = torch.stack([torch.zeros_like(half_l), torch.zeros_like(half_l), half_tf, -half_tf, half_tr, -half_tr], dim=-1)
+        lon = torch.stack([zero, half_l, half_l, half_l, -half_l, -half_l], dim=-1)
+        lat = torch.stack([zero, zero, half_tf, -half_tf, half_tr, -half_tr], dim=-1)
         px = x.unsqueeze(-1) + lon * c.unsqueeze(-1) - lat * s_.unsqueeze(-1)
         py = y.unsqueeze(-1) + lon * s_.unsqueeze(-1) + lat * c.unsqueeze(-1)
         pts = torch.stack([px, py], dim=-1)  # [B, 6, 2]
@@ -375,8 +389,11 @@ class TrackEnv(EnvBase):
         return self._by_track(lambda track, ref, p: {"ref_window": ref.window(p, horizon),
                                                      "desired": ref.desired_point(p)}, progress)
 
-    def _seen(self, x, y, psi, speed, steer_applied, g) -> dict:
-        """The observed keys of ``MEASURED_KEYS`` for a car at (x, y, psi, speed) with geometry ``g``."""
+    def _measure_math(self, x, y, psi, speed, steer_applied, wheelbase, track_front, track_rear, prev_s) -> dict:
+        """The observed keys of ``MEASURED_KEYS`` for cars at (x, y, psi, speed) with the applied
+        steering angle, and the track half widths (``width_left_m`` / ``width_right_m``) at their s.
+        Tensors in, tensors out (``compile_observation=True`` runs it through torch.compile)."""
+        g = self._geometry(x, y, psi, wheelbase, track_front, track_rear, prev_s)
         wheel_heading = psi.unsqueeze(-1) + torch.stack(
             [steer_applied, steer_applied, torch.zeros_like(psi), torch.zeros_like(psi)], dim=-1)
         return {
@@ -392,6 +409,8 @@ class TrackEnv(EnvBase):
             "front_heading_error_rad": wrap_angle(psi - g["ref_heading"][:, 1]),
             "curvature_1_m": g["curvature_1_m"],
             "ref_speed_m_s": g["ref_speed_m_s"],
+            "width_left_m": g["width_left_m"],
+            "width_right_m": g["width_right_m"],
         }
 
     def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
@@ -403,12 +422,12 @@ class TrackEnv(EnvBase):
         B = self.batch_size[0]
         t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
         o = self.plant.observe(state, self._plant_params(params, t_perturb))
-        x, y, psi = o["x_m"], o["y_m"], o["heading_rad"]
-        g = self._geometry(x, y, psi, params, prev_s)
-        true = self._seen(x, y, psi, o["speed_m_s"], o["steer_rad"], g)
+        body = (params.get("wheelbase_m"), params.get("track_front_m"), params.get("track_rear_m"))
+        true = self._measure(o["x_m"], o["y_m"], o["heading_rad"], o["speed_m_s"], o["steer_rad"], *body, prev_s)
+        widths = (true.pop("width_left_m"), true.pop("width_right_m"))
         # Unwrapped progress: the change of s is taken modulo the lap (|ds| << L per step).
         half_lap = 0.5 * self.lap_length_m
-        ds = torch.remainder(g["s_cw"] - prev_s + half_lap, self.lap_length_m) - half_lap
+        ds = torch.remainder(true["frenet_s_m"] - prev_s + half_lap, self.lap_length_m) - half_lap
         progress = progress_prev + ds
 
         seen, weights = true, {}
@@ -419,9 +438,10 @@ class TrackEnv(EnvBase):
             if c.channel == "observation":
                 measured = c.apply(measured, p, weights[c.kind], self._generator)
         if any(c.channel == "observation" for c in self.perturbations):
-            gm = self._geometry(measured["x_m"], measured["y_m"], measured["heading_rad"], params, g["s_cw"])
-            seen = {**true, **self._seen(measured["x_m"], measured["y_m"], measured["heading_rad"],
-                                         measured["speed_m_s"], o["steer_rad"], gm)}
+            seen = self._measure(measured["x_m"], measured["y_m"], measured["heading_rad"], measured["speed_m_s"],
+                                 o["steer_rad"], *body, true["frenet_s_m"])
+            for k in ("width_left_m", "width_right_m"):
+                seen.pop(k)
 
         data = {
             **seen,
@@ -441,4 +461,4 @@ class TrackEnv(EnvBase):
         if weights:
             data["perturb_weight"] = TensorDict(weights, batch_size=self.batch_size, device=self.device)
         obs = TensorDict(data, batch_size=self.batch_size, device=self.device)
-        return obs, (g["width_left_m"], g["width_right_m"])
+        return obs, widths

@@ -92,6 +92,7 @@ class EnvConfig:
     laps: int = in_range(1, "[1, 100]")
     initial_speed_m_s: Optional[float] = in_range(None, "[0, 100]", "m/s")  # None: start at the reference speed
     start_s_m: float = in_range(0.0, "[0, 1e6]", "m")  # arc length of the start (wraps around the lap)
+    compile: bool = False  # torch.compile the observation's geometry (opt-in: ~20 s per batch size, then cached)
 
 
 @dataclass

@@ -959,12 +959,18 @@ except ImportError:  # pragma: no cover
     _HydraCallback = object
 
 
+#: what a ReportCallback writes: the paper's tables (write_report) or a robustness study
+#: (glc_torchrl.robustness.write_robustness_report)
+STUDIES = ("paper", "robustness")
+
+
 class ReportCallback(_HydraCallback):
     """Hydra callback: write the report into the sweep folder when a multirun ends.
 
     In the experiments (conf/experiment/*.yaml) as ``hydra.callbacks.report``; off with
     ``hydra.callbacks.report.enabled=false``; on for any sweep with
-    ``+hydra.callbacks.report._target_=glc_torchrl.report.ReportCallback``.
+    ``+hydra.callbacks.report._target_=glc_torchrl.report.ReportCallback``; ``study: robustness``
+    writes the robustness study's report instead of the paper's tables.
 
     A failed job never ends the sweep (``launch/run.py: run_job`` records it in failure.json), so
     ``on_multirun_end`` writes the report with the failed cells marked and their reasons; a sweep
@@ -973,7 +979,10 @@ class ReportCallback(_HydraCallback):
     """
 
     def __init__(self, enabled: bool = True, figures: bool = True, out: str | None = None,
-                 paper_csv: str | None = None) -> None:
+                 paper_csv: str | None = None, study: str = "paper") -> None:
+        if study not in STUDIES:
+            raise ValueError(f"ReportCallback: study = {study!r}; studies: {', '.join(STUDIES)}")
+        self.study = study
         self.enabled = bool(enabled)
         self.figures = bool(figures)
         self.out = out
@@ -988,8 +997,13 @@ class ReportCallback(_HydraCallback):
             return
         self._done = True
         try:
-            path = write_report(self._sweep_dir, out=self.out, paper_csv=self.paper_csv, figures=self.figures,
-                                note=note)
+            if self.study == "robustness":
+                from glc_torchrl.robustness import write_robustness_report
+
+                path = write_robustness_report(self._sweep_dir, out=self.out, figures=self.figures, note=note)
+            else:
+                path = write_report(self._sweep_dir, out=self.out, paper_csv=self.paper_csv, figures=self.figures,
+                                    note=note)
             print(f"report: {path}")
         except Exception as e:  # noqa: BLE001  (the sweep's results are on disk whatever happens here)
             print(f"error: the report of {self._sweep_dir} failed: {type(e).__name__}: {e} "

@@ -4,9 +4,13 @@ figures and a run index, written into the folder (or --out).
     python launch/report.py outputs/experiments/paper/2026-12-13_02-30-00
     python launch/report.py outputs/eval --out /tmp/report          # a folder of several sweeps
     python launch/report.py DIR --paper-csv shared/paper/paper_results.csv --no-figures
+    python launch/report.py outputs/experiments/robustness/<date>   # robustness.md (auto-detected)
 
 Writes report.md, table2.csv ... table6.csv (the paper's layout), cells.csv (one row per cell),
-run_index.csv / run_index.md and figures/*.png. The logic is glc_torchrl.report.
+run_index.csv / run_index.md and figures/*.png. The logic is glc_torchrl.report. A robustness
+study (+experiment=robustness; ``--study robustness``, or found by its conditions) writes
+robustness.md, robustness_*.csv, breaking_points.csv and figures/robustness_*.png instead
+(glc_torchrl.robustness).
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paper-csv", type=Path, default=PAPER_CSV, help=f"the paper's numbers (default {PAPER_CSV})")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: the folder itself)")
     ap.add_argument("--no-figures", action="store_true", help="tables, summary and run index only")
+    ap.add_argument("--study", choices=("auto", "paper", "robustness"), default="auto",
+                    help="the paper's tables or a robustness study (auto: robustness when a cell's perturbation "
+                         "is outside none / D1 / D2)")
     ap.add_argument("--no-track-files", action="store_true",
                     help="draw curvature from the traces instead of loading the track files")
     args = ap.parse_args(argv)
@@ -38,6 +45,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: paper CSV {args.paper_csv} does not exist", file=sys.stderr)
         return 2
     try:
+        study = args.study
+        if study == "auto":
+            from glc_torchrl.robustness import is_robustness_folder
+
+            study = "robustness" if is_robustness_folder(args.folder) else "paper"
+        if study == "robustness":
+            from glc_torchrl.robustness import write_robustness_report
+
+            print(f"report: {write_robustness_report(args.folder, out=args.out, figures=not args.no_figures)}")
+            return 0
         report = write_report(args.folder, out=args.out, paper_csv=args.paper_csv, figures=not args.no_figures,
                               load_tracks=not args.no_track_files)
     except (OSError, ValueError) as e:

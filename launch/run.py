@@ -3,8 +3,8 @@
     python launch/run.py controller=stanley track=kyalami perturb=D1
     python launch/run.py -m controller=stanley track=montreal,kyalami perturb=none,D1,D2
 
-Reads top to bottom: make_* calls, then the Collector loop, then the results. ``main`` returns the
-overall lateral RMSE (m) for sweepers.
+Reads top to bottom: make_* calls, then the loop (TorchRL's Collector; ``OneFrameDriver`` for online
+learners), then the results. ``main`` returns the overall lateral RMSE (m) for sweepers.
 """
 
 from __future__ import annotations
@@ -112,31 +112,31 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
                                      vehicle_name=world.cells[0].vehicle if world.cells else cfg.vehicle.name))
     learners = [m for m in policy.modules() if callable(getattr(m, "online_update", None))]
 
-    from torchrl.collectors import Collector
-
     B = env.batch_size[0]
-    # Online learners update after every transition: one frame per env per Collector batch.
-    steps_per_batch = 1 if learners else max(1, int(cfg.run.steps_per_batch))
-    batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
-    collector = Collector(
-        env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
-        reset_at_each_iter=False, auto_register_policy_transforms=False,
-    )
+    # Online learners update after every transition, so they are driven one frame at a time by
+    # OneFrameDriver; the others by TorchRL's Collector, run.steps_per_batch frames per batch.
+    collector = OneFrameDriver(env, policy) if learners else make_collector(env, policy, cfg.run.steps_per_batch)
     # streamed as the lap runs; a batched run writes each row's run.mcap at the end instead
     mcap = _open_mcap(cfg, out, world.tracks[0]) if cfg.logger.mcap and not world.cells else None
     recorder = _Recorder(B, [c.kind for c in env.perturbations])
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
+    # the loop's own parts (the policy times itself; the Collector calls it once before the loop)
+    loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s)}
     t_start = time.perf_counter()
     with _SignalGuard() as guard:
         try:
             try:
                 with _progress(cfg, max(r.lap_waypoints for r in world.references)) as bar:
                     for batch in collector:
+                        t0 = time.perf_counter()
                         for learner in learners:  # the GVM then the GLC learn from this transition
                             learner.online_update(batch)
+                        t1 = time.perf_counter()
                         n_new = recorder.add(batch, mcap)
                         bar.update(n_new)
+                        loop_s["update"] += t1 - t0
+                        loop_s["record"] += time.perf_counter() - t1
                         if recorder.all_done:
                             break
             finally:
@@ -153,22 +153,22 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
             if mcap is not None:
                 mcap.close()
         wall_s = time.perf_counter() - t_start
-        results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world)
+        results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, loop_s)
     if error is not None:
         raise error
     return results
 
 
-def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world) -> dict:
+def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, loop_s=None) -> dict:
     interrupted = interrupt is not None or error is not None
     trace = recorder.trace(row=0)
-    results = _results(cfg, env, trace, policy, wall_s, interrupted, world.reference_of(0))
+    results = _results(cfg, env, trace, policy, wall_s, interrupted, world.reference_of(0), loop_s)
     _mark_end(results, trace, interrupt, error)
     _merge_run_stats(results, policy)
     if env.batch_size[0] > 1:
         results["batch"] = [_row_summary(recorder.trace(row=i), env) for i in range(env.batch_size[0])]
     if world.cells:
-        return _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, results)
+        return _write_row_cells(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, results, loop_s)
     if cfg.logger.trace_csv:
         write_trace_csv(out / "trace.csv", trace)
     if cfg.logger.results_json:
@@ -184,6 +184,40 @@ def _mark_end(results: dict, trace: dict, interrupt, error) -> None:
     if error is not None and not trace["_done"]:
         results["terminated_reason"] = "error"
         results["error"] = f"{type(error).__name__}: {error}"
+
+
+def make_collector(env, policy, steps_per_batch: int):
+    """TorchRL's Collector over ``env``: ``steps_per_batch`` frames of every row per batch, until the
+    longest episode can have ended (``env.max_steps``)."""
+    from torchrl.collectors import Collector
+
+    B, steps_per_batch = env.batch_size[0], max(1, int(steps_per_batch))
+    batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
+    return Collector(env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
+                     reset_at_each_iter=False, auto_register_policy_transforms=False)
+
+
+class OneFrameDriver:
+    """Batches of one frame per row ([B, 1], as a Collector with ``frames_per_batch = B`` gives them)
+    from ``env.step_and_maybe_reset`` and the policy, without a Collector: at one frame per batch
+    the Collector stacks every key of the frame into its buffers and copies them out again, which
+    costs more than the env step itself (benchmarks/bench_lap.py). The same calls in the same order
+    as the Collector's rollout: policy (without autograd), step, reset of done rows."""
+
+    def __init__(self, env, policy):
+        self.env, self.policy = env, policy
+        self.frames = env.max_steps + 1
+
+    def __iter__(self):
+        td = self.env.reset()
+        for _ in range(self.frames):
+            with torch.no_grad():
+                td = self.policy(td)
+            out, td = self.env.step_and_maybe_reset(td)
+            yield out.unsqueeze(-1)
+
+    def shutdown(self) -> None:
+        pass
 
 
 class _Recorder:
@@ -285,7 +319,7 @@ def _row_summary(trace: dict, env) -> dict:
             "terminated_reason": reason, "metrics": m}
 
 
-def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, reference) -> dict:
+def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, reference, loop_s=None) -> dict:
     m = run_metrics(trace["lateral_error_m"], trace["_is_turn"], trace["steer_cmd"], env.dt_s)
     steps = int(len(trace["t"]))
     reason = _reason_name(trace, interrupted)
@@ -306,14 +340,27 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
         "vehicle": cfg.vehicle.name, "plant": cfg.plant.name, "seed": int(cfg.run.seed), "steps": steps,
         "lap_completed": lap_completed, "terminated_reason": reason, "metrics": metrics,
         "timing": {"policy_ms_p50": pol["p50"], "policy_ms_p99": pol["p99"], "wall_s": wall_s,
-                   "steps_per_s": steps / wall_s if wall_s > 0 else None},
+                   "steps_per_s": steps / wall_s if wall_s > 0 else None, **_loop_timing(policy, wall_s, loop_s)},
         "config": OmegaConf.to_container(cfg, resolve=True),
         "versions": {"python": platform.python_version(), "torch": torch.version.__version__,
                      "torchrl": _version("torchrl"), "tensordict": _version("tensordict")},
     }
 
 
-def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results) -> dict:
+def _loop_timing(policy, wall_s: float, loop_s: dict) -> dict:
+    """Where the loop's wall time went, in s: the policy's calls, the online learners' updates, the
+    recorder (trace, MCAP) and the rest: the env step and what drives it (Collector or OneFrameDriver); per env step in ms."""
+    loop = loop_s or {"update": 0.0, "record": 0.0, "first_policy_call": 0}
+    in_loop = policy.times_s[int(loop["first_policy_call"]):]
+    calls, policy_s = len(in_loop), float(sum(in_loop))
+    rest_s = wall_s - policy_s - loop["update"] - loop["record"]
+    per = (lambda v: 1e3 * v / calls) if calls else (lambda v: None)  # noqa: E731
+    return {"policy_s": policy_s, "learner_update_s": loop["update"], "recorder_s": loop["record"],
+            "env_and_driver_s": rest_s, "env_and_driver_ms_per_step": per(rest_s),
+            "outside_controller_ms_per_step": per(rest_s + loop["record"])}
+
+
+def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results, loop_s=None) -> dict:
     """Batched mode: row i is the cell (controller, its track, perturbation and vehicle, plant); its
     results.json and trace.csv go to ``rows/<i>_<track>_<perturb>_<vehicle>/`` as a one-job-per-cell
     run would write them (per-row learner statistics where the policy reports them under
@@ -324,7 +371,7 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, e
     for i, c in enumerate(world.cells):
         trace = recorder.trace(row=i)
         cell = _results(cfg, env, trace, policy, wall_s, interrupt is not None or error is not None,
-                        world.reference_of(i))
+                        world.reference_of(i), loop_s)
         _mark_end(cell, trace, interrupt, error)
         cell.update(track=c.track, vehicle=c.vehicle, perturb=c.perturb_label,
                     perturbations=[q.describe() for q in from_config(c.perturb)])

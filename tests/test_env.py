@@ -1,3 +1,4 @@
+import os
 import math
 
 import numpy as np
@@ -120,3 +121,34 @@ def test_rows_on_two_tracks_equal_their_own_envs(stadium_track):
             assert_close_across_paths(ro[key][rows], alone[key], steps=80, msg=f"{track.name} {key}")
     with pytest.raises(ValueError, match="row_track must give each of the 3 rows an index into the 2 tracks"):
         TrackEnv(tracks, refs, make_plant("dynamic"), params, row_track=[0, 2, 0])
+
+
+@pytest.mark.slow  # compiles (~20 s)
+def test_compiled_observation_equals_eager(stadium_track):
+    """env.compile: the observation's geometry through torch.compile drives the same lap as eagerly
+    (to the rounding rule: another code path), with an observation perturbation measured twice."""
+    import shutil
+
+    from numerics import assert_close_across_paths
+
+    if not any(shutil.which(n) for n in (os.environ.get("CXX", ""), "g++", "c++", "clang++") if n):
+        pytest.skip("no C++ compiler for torch.compile")
+    runs = []
+    for compiled in (False, True):
+        env = _env(stadium_track, "dynamic", 2, perturb="pose_noise", compile_observation=compiled)
+        policy = compose(make_stanley(), make_pid())
+        td = policy(env.reset())
+        tds = []
+        for _ in range(40):
+            out = env.step(td)
+            tds.append(out["next"].exclude("params"))
+            td = policy(step_mdp(out))
+        runs.append(torch.stack(tds))
+        if compiled:
+            assert env._measure.failed is None and env._measure.compile_s is not None
+    for key in runs[0].keys(True, True):
+        a, b = runs[0].get(key), runs[1].get(key)
+        if a.is_floating_point():
+            assert_close_across_paths(b, a, steps=40, msg=str(key))
+        else:
+            assert torch.equal(a, b), key

@@ -176,3 +176,37 @@ def test_paper_batched_covers_the_same_cells_as_paper():
             assert rows, job
             cells |= {(c.controller.name, r.perturb_label, r.vehicle, r.track) for r in rows}
     assert cells == {(*k, t) for k in EXPECTED["paper"] for t in TRACKS}
+
+
+def test_robustness_covers_the_issue_conditions_on_six_tracks_for_three_controllers():
+    """experiment=robustness: 6 jobs (controller x half of the tracks) whose rows are the tracks x
+    18 conditions; each condition parses into the perturbation it names."""
+    from envs.perturbations import from_config
+
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=["+experiment=robustness"], return_hydra_config=True)
+        assert cfg.hydra.mode.name == "MULTIRUN"
+        assert cfg.hydra.callbacks.report.study == "robustness"
+        assert cfg.logger.trace_csv  # the mid-lap recovery reads the traces
+        jobs = _jobs(cfg)
+        assert len(jobs) == 6
+        cells = set()
+        for job in jobs:
+            c = compose("config", overrides=["+experiment=robustness", *job])
+            cells |= {(c.controller.name, r.perturb_label, r.track) for r in row_cells(c)}
+    conditions = {p for _, p, _ in cells}
+    assert len(cells) == 3 * 6 * 18 and len(conditions) == 18
+    found = {}
+    for p in conditions:
+        qs = from_config(p)
+        assert len(qs) <= 1, p
+        if qs:
+            q = qs[0]
+            level = {"steer_offset": "offset_deg", "friction": "scale", "actuator_delay": "delay_s", "mass": "scale",
+                     "sensor_noise": "pose_std_m"}[q.kind]
+            found.setdefault((q.kind, q.onset_s > 0), set()).add(getattr(q, level))
+    assert found[("steer_offset", False)] == {-3.0, -1.5, 1.5, 3.0}
+    assert found[("friction", False)] == found[("friction", True)] == {0.8, 0.6, 0.5, 0.4}
+    assert found[("actuator_delay", False)] == {0.05, 0.1, 0.2}
+    assert found[("mass", False)] == {1.3}
+    assert ("sensor_noise", False) in found

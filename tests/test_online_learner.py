@@ -22,7 +22,7 @@ from glc_torchrl.controllers import compose, make_pid
 from glc_torchrl.controllers.glc import GLC_VARIANTS, GraphLateralController, OnlineGLCLearner, make_glc_policy
 from glc_torchrl.controllers.online import OnlineLearningPolicy
 from glc_torchrl.learning import StackedAdam
-from glc_torchrl.learning.online_learner import _MaybeCompiled
+from glc_torchrl.compiling import MaybeCompiled
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
 from glc_torchrl.reference import build_reference
@@ -351,7 +351,7 @@ def test_compiled_functions_of_two_learners_never_share_graphs():
     each object's own: two objects with other settings and equal input shapes get their own
     graphs, and a new shape compiles anew."""
     a, b = _Scaled(2.0), _Scaled(3.0)
-    ca, cb = _MaybeCompiled(a.f, a.f, "a"), _MaybeCompiled(b.f, b.f, "b")
+    ca, cb = MaybeCompiled(a.f, a.f, "a"), MaybeCompiled(b.f, b.f, "b")
     x = torch.linspace(-1.0, 1.0, 5)
     assert_close_across_paths(ca(x), 2.0 * torch.sin(x), steps=2)
     assert_close_across_paths(cb(x), 3.0 * torch.sin(x), steps=2)

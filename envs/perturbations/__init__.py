@@ -30,7 +30,7 @@ for _m in pkgutil.iter_modules(__path__):
         importlib.import_module(f"{__name__}.{_m.name}")
 
 __all__ = ["Perturbation", "PerturbationError", "KINDS", "CHANNELS", "PERTURB_KEY", "register", "get_kind",
-           "weight", "write_rows", "kinds_in", "check_applies", "PRESET_DIR", "preset_names", "resolve_name",
+           "weight", "write_rows", "kinds_in", "check_applies", "PRESET_DIR", "preset_names", "resolve_name", "parse_spec",
            "from_config", "label_of", "dirname_of", "rows_from_spec", "apply_perturbations", "option_names"]
 
 #: the presets (``conf/perturb/*.yaml``)
@@ -72,8 +72,71 @@ def _entry(settings: Mapping[str, Any], where: str) -> Perturbation:
         raise PerturbationError(f"{where}: {e}") from None
 
 
+def _split_top(text: str, sep: str) -> list[str]:
+    """``text`` split at ``sep`` outside parentheses."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += (ch == "(") - (ch == ")")
+        if depth < 0:
+            raise PerturbationError(f"perturbation {text!r}: unbalanced ')'")
+        if ch == sep and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    if depth:
+        raise PerturbationError(f"perturbation {text!r}: unbalanced '('")
+    return [*parts, cur]
+
+
+def _parse_one(text: str) -> tuple[str, list[Perturbation]]:
+    """(label, perturbations) of one term: a preset, a kind, or ``kind(setting=value,...)``."""
+    text = text.strip()
+    if "(" not in text:
+        return text, resolve_name(text)
+    if not text.endswith(")"):
+        raise PerturbationError(f"perturbation {text!r}: expected kind(setting=value,...)")
+    kind, body = text[:-1].split("(", 1)
+    kind = kind.strip()
+    if kind not in KINDS:
+        raise PerturbationError(f"perturbation {text!r}: unknown kind {kind!r}; kinds: {', '.join(sorted(KINDS))} "
+                                "(settings in parentheses take a kind, not a preset)")
+    settings = {}
+    for item in filter(None, (i.strip() for i in _split_top(body, ","))):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise PerturbationError(f"perturbation {text!r}: {item!r} is not setting=value")
+        value = value.strip()
+        settings[key.strip()] = None if value in ("null", "None") else value
+    q = get_kind(kind).from_settings(settings)
+    return q.label(), [q]
+
+
+def parse_spec(text: str) -> list[tuple[str, Perturbation]]:
+    """(label, perturbation) of a text spec: presets, kinds and ``kind(setting=value,...)`` joined
+    by ``+``, e.g. ``D1+friction(scale=0.6,onset_s=200,ramp_s=2)`` (the labels results carry read
+    back into the same perturbations); ``none`` or ``""`` is nothing."""
+    out = []
+    for term in _split_top(text, "+"):
+        if not term.strip():
+            if text.strip():
+                raise PerturbationError(f"perturbation {text!r}: an empty term")
+            continue
+        label, qs = _parse_one(term)
+        out += [(label, q) for q in qs]
+    kinds = [q.kind for _, q in out]
+    dup = sorted({k for k in kinds if kinds.count(k) > 1})
+    if dup:
+        raise PerturbationError(f"perturbation {text!r}: the kind(s) {', '.join(dup)} appear more than once; "
+                                "a run holds each kind once")
+    return out
+
+
 def resolve_name(name: str) -> list[Perturbation]:
-    """The perturbations of a preset or kind name (a kind alone: its defaults)."""
+    """The perturbations of a preset or kind name (a kind alone: its defaults), or of a text spec
+    (``parse_spec``: ``D1+D2``, ``friction(scale=0.6)``)."""
+    if "(" in name or "+" in name:
+        return [q for _, q in parse_spec(name)]
     preset = _load_preset(name)
     if preset is not None:
         return [_entry(preset, f"preset {name}")] if preset else []
@@ -92,7 +155,7 @@ def _labelled(node: Any) -> list[tuple[str, Perturbation]]:
     if isinstance(node, DictConfig):
         node = OmegaConf.to_container(node, resolve=True)
     if isinstance(node, str):
-        return [(node, q) for q in resolve_name(node)]
+        return parse_spec(node)
     if not isinstance(node, Mapping):
         raise PerturbationError(f"perturb: expected a mapping, got {node!r}")
     flat = {k: v for k, v in node.items() if not isinstance(v, Mapping)}

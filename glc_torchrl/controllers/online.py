@@ -1,8 +1,8 @@
 """A lateral policy that learns while it drives, and the dithered Stanley used to pre-train it.
 
 ``OnlineLearningPolicy`` wraps the GLC's policy and its ``OnlineGLCLearner`` (one learner per env
-row): the Collector calls it like any policy; ``launch/run.py`` calls ``online_update(batch)`` after
-every Collector batch of one frame per env (``needs_every_step``), so each transition updates the
+row): the run's loop calls it like any policy; ``launch/run.py`` calls ``online_update(batch)`` after
+every batch of one frame per env (``needs_every_step``; ``OneFrameDriver``), so each transition updates the
 GVM then the GLC before the next command. ``run_stats()`` feeds results.json (``gvm.position_rmse_m`` — the
 one-step position error of the GVM's prediction made *before* the transition was learned from, as
 the paper's Table IV — and the inference / update timings).

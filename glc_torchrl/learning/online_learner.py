@@ -22,12 +22,7 @@ compiler, an unsupported platform) they fall back to the same eager functions wi
 from __future__ import annotations
 
 import copy
-import itertools
-import os
-import shutil
 import time
-import types
-import warnings
 from typing import Any, Callable, Mapping, Sequence
 
 import torch
@@ -35,6 +30,7 @@ from tensordict import TensorDictBase
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
+from glc_torchrl.compiling import MaybeCompiled, compiler_available
 from glc_torchrl.learning.stacked_adam import StackedAdam
 from glc_torchrl.learning.stacked_weights import FlatLayout
 from glc_torchrl.models.glc import GraphLateralController
@@ -46,16 +42,6 @@ __all__ = ["OnlineGLCLearner", "NETS", "CHECKPOINT_FORMAT", "compiler_available"
 #: version of ``state_dict``'s layout (part of the automatic checkpoint name, envs/builders.py)
 CHECKPOINT_FORMAT = 2
 
-
-def compiler_available() -> bool:
-    """Whether ``controller.compile=null`` (auto) compiles: ``GLC_COMPILE=0`` / ``1`` says so (the
-    test suite sets 0), else whether ``torch.compile``'s CPU backend can build here, a C++
-    compiler on PATH (``$CXX``, ``g++``, ``c++`` or ``clang++``)."""
-    forced = os.environ.get("GLC_COMPILE", "").strip()
-    if forced in ("0", "1"):
-        return forced == "1"
-    names = [os.environ.get("CXX", ""), "g++", "c++", "clang++"]
-    return any(n and shutil.which(n) for n in names)
 
 #: the two networks of a learner
 NETS = ("gvm", "glc")
@@ -123,59 +109,6 @@ class _Steer(nn.Module):
 
     def forward(self, rows: Mapping) -> Tensor:
         return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)[0]
-
-
-_FUNCTION_IDS = itertools.count()
-#: inductor's C++ wrapper: the compiled graph's buffer bookkeeping runs in C++, not Python (at batch 1
-#: that bookkeeping, a few hundred buffer views a call, cost more than the kernels)
-_INDUCTOR_OPTIONS = {"cpp_wrapper": True}
-
-
-def _own_code(method: Callable) -> Callable:
-    """``method`` (bound) with a code object of its own: torch.compile keeps its compiled graphs per
-    code object, so a learner whose guards are reduced to its inputs (``_input_guards``) never runs
-    another learner's graph (other settings, other networks) that happens to take equal shapes."""
-    f = method.__func__
-    code = f.__code__.replace(co_name=f"{f.__name__}_{next(_FUNCTION_IDS)}")
-    return types.MethodType(types.FunctionType(code, f.__globals__, code.co_name, f.__defaults__, f.__closure__),
-                            method.__self__)
-
-
-def _input_guards(entries) -> list[bool]:
-    """torch.compile's ``guard_filter_fn``: keep the guards on the call's tensors (shape, dtype,
-    stride: another shape compiles anew) and the global state (grad mode etc.), drop the thousands on
-    the learner's modules, layout names and settings, which are fixed for the learner's life (its
-    compiled functions are its own, ``_own_code``). Those cost ~0.3 ms a call at batch 1."""
-    return [e.guard_type in ("GLOBAL_STATE", "SHAPE_ENV")
-            or (e.guard_type == "TENSOR_MATCH" and not e.is_global and not isinstance(e.value, nn.Parameter))
-            for e in entries]
-
-
-class _MaybeCompiled:
-    """``fn`` through ``torch.compile``; after a failure to compile, ``eager`` (the same maths, warned once)."""
-
-    def __init__(self, fn: Callable, eager: Callable, name: str):
-        self.fn, self.name = eager, name
-        self.compiled = torch.compile(_own_code(fn), dynamic=False,
-                                      options={"guard_filter_fn": _input_guards, **_INDUCTOR_OPTIONS})
-        self.failed: BaseException | None = None
-        self.compile_s: float | None = None
-
-    def __call__(self, *args):
-        if self.failed is not None:
-            return self.fn(*args)
-        first = self.compile_s is None
-        t0 = time.perf_counter()
-        try:
-            out = self.compiled(*args)
-        except Exception as e:  # noqa: BLE001 -- any compiler failure: the eager function is the same maths
-            self.failed = e
-            warnings.warn(f"glc: compiling the {self.name} failed ({type(e).__name__}: {str(e)[:200]}); "
-                          "running it eagerly", RuntimeWarning, stacklevel=2)
-            return self.fn(*args)
-        if first:
-            self.compile_s = time.perf_counter() - t0
-        return out
 
 
 class OnlineGLCLearner:
@@ -263,12 +196,12 @@ class OnlineGLCLearner:
     def compile(self, enabled: bool = True) -> None:
         """Run ``steer`` and ``update`` through ``torch.compile`` (``enabled=False``: eagerly)."""
         if not enabled:
-            self.compiled: dict[str, _MaybeCompiled] = {}
+            self.compiled: dict[str, MaybeCompiled] = {}
             self._fns: dict[str, Callable] = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
             return
-        self.compiled = {"steer": _MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
-                         "gvm": _MaybeCompiled(self._gvm_grads_in_graph, self._gvm_grads, "GVM update"),
-                         "glc": _MaybeCompiled(self._glc_grads_in_graph, self._glc_grads, "GLC update")}
+        self.compiled = {"steer": MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
+                         "gvm": MaybeCompiled(self._gvm_grads_in_graph, self._gvm_grads, "GVM update"),
+                         "glc": MaybeCompiled(self._glc_grads_in_graph, self._glc_grads, "GLC update")}
         self._fns = dict(self.compiled)
 
     # ------------------------------------------------------------------ the public steps
