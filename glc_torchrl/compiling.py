@@ -18,7 +18,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-__all__ = ["MaybeCompiled", "compiler_available", "own_code", "input_guards", "INDUCTOR_OPTIONS"]
+__all__ = ["MaybeCompiled", "compiler_available", "cxx_on_path", "own_code", "input_guards", "INDUCTOR_OPTIONS"]
 
 
 def compiler_available() -> bool:
@@ -28,8 +28,12 @@ def compiler_available() -> bool:
     forced = os.environ.get("GLC_COMPILE", "").strip()
     if forced in ("0", "1"):
         return forced == "1"
-    names = [os.environ.get("CXX", ""), "g++", "c++", "clang++"]
-    return any(n and shutil.which(n) for n in names)
+    return cxx_on_path()
+
+
+def cxx_on_path() -> bool:
+    """Whether a C++ compiler for inductor's CPU backend is on PATH (``$CXX``, ``g++``, ``c++``, ``clang++``)."""
+    return any(n and shutil.which(n) for n in (os.environ.get("CXX", ""), "g++", "c++", "clang++"))
 
 
 _FUNCTION_IDS = itertools.count()

@@ -103,7 +103,7 @@ class RowsConfig:
 
     track: List[str] = field(default_factory=list)  # track names (glc_torchrl.tracks.TRACK_NAMES)
     vehicle: List[str] = field(default_factory=list)  # vehicle names; controller=glc takes one
-    perturb: List[str] = field(default_factory=list)  # perturbation presets or kinds (their defaults)
+    perturb: List[str] = field(default_factory=list)  # presets, kinds, or text specs: friction(scale=0.6)+D1
 
 
 @dataclass

@@ -651,6 +651,10 @@ def _track_order(track: str | None) -> tuple:
     return (TRACKS.index(track), "") if track in TRACKS else (len(TRACKS), str(track))
 
 
+def _controller_order(controller: str | None) -> tuple:
+    return (CONTROLLERS.index(controller), "") if controller in CONTROLLERS else (len(CONTROLLERS), str(controller))
+
+
 def markdown_table(rows: Sequence[Mapping], columns: Sequence[str], floats: int = 4) -> list[str]:
     def f(v):
         if v is None:
@@ -793,12 +797,9 @@ def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, loa
             track_cache[name] = _load_track(track_rec[name]) if load_tracks and name in track_rec else None
         return track_cache[name]
 
-    def ctrl_order(c: str) -> tuple:
-        return (CONTROLLERS.index(c), "") if c in CONTROLLERS else (len(CONTROLLERS), c)
-
     trace_for_curvature: dict[str, Any] = {}
     for (plant, pert, track), runs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], _track_order(kv[0][2]))):
-        traces = {c: _read_trace(runs[c]["trace_csv"]) for c in sorted(runs, key=ctrl_order)}
+        traces = {c: _read_trace(runs[c]["trace_csv"]) for c in sorted(runs, key=_controller_order)}
         traces = {c: df for c, df in traces.items() if df is not None}
         if not traces:
             continue
@@ -959,9 +960,25 @@ except ImportError:  # pragma: no cover
     _HydraCallback = object
 
 
-#: what a ReportCallback writes: the paper's tables (write_report) or a robustness study
-#: (glc_torchrl.robustness.write_robustness_report)
+#: what a report is of: the paper's tables (write_report) or a robustness study
+#: (glc_torchrl.robustness.write_robustness_report); ``auto`` tells them apart by the conditions
 STUDIES = ("paper", "robustness")
+
+
+def write_study_report(folder: str | os.PathLike, study: str = "auto", *, out: str | os.PathLike | None = None,
+                       paper_csv: str | os.PathLike | None = None, figures: bool = True, load_tracks: bool = True,
+                       note: str = "") -> Path:
+    """``write_report`` or ``write_robustness_report`` of ``folder``, as ``study`` says (``auto``: a
+    robustness study when a cell's perturbation is outside the paper's none / D1 / D2)."""
+    from glc_torchrl.robustness import is_robustness_folder, write_robustness_report
+
+    if study not in (*STUDIES, "auto"):
+        raise ValueError(f"study = {study!r}; studies: auto, {', '.join(STUDIES)}")
+    if study == "auto":
+        study = "robustness" if is_robustness_folder(folder) else "paper"
+    if study == "robustness":
+        return write_robustness_report(folder, out=out, figures=figures, note=note)
+    return write_report(folder, out=out, paper_csv=paper_csv, figures=figures, load_tracks=load_tracks, note=note)
 
 
 class ReportCallback(_HydraCallback):
@@ -997,13 +1014,8 @@ class ReportCallback(_HydraCallback):
             return
         self._done = True
         try:
-            if self.study == "robustness":
-                from glc_torchrl.robustness import write_robustness_report
-
-                path = write_robustness_report(self._sweep_dir, out=self.out, figures=self.figures, note=note)
-            else:
-                path = write_report(self._sweep_dir, out=self.out, paper_csv=self.paper_csv, figures=self.figures,
-                                    note=note)
+            path = write_study_report(self._sweep_dir, self.study, out=self.out, paper_csv=self.paper_csv,
+                                      figures=self.figures, note=note)
             print(f"report: {path}")
         except Exception as e:  # noqa: BLE001  (the sweep's results are on disk whatever happens here)
             print(f"error: the report of {self._sweep_dir} failed: {type(e).__name__}: {e} "

@@ -26,8 +26,8 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from glc_torchrl.report import (
-    CONTROLLERS, TRACKS, _read_trace, _track_order, _write_csv, collect_records, dedupe, label, markdown_table,
-    metric_value,
+    PERTURBATIONS, TRACKS, _controller_order, _read_trace, _track_order, _write_csv, collect_records, dedupe, label,
+    markdown_table, metric_value,
 )
 
 #: |lateral error| under which a mid-lap perturbation counts as recovered (m; the issue's 0.05 m)
@@ -159,12 +159,8 @@ def study_rows(records: Sequence[Mapping], threshold_m: float = RECOVERY_THRESHO
         base = baseline.get((r["controller"], r["track"]))
         if base is not None and base["completed"] and base["_trace"]:
             r["recovery_s_unperturbed"] = recovery(base["_trace"], r["onset_s"])
-    rows.sort(key=lambda r: (_ctrl_order(r["controller"]), r["_order"], _track_order(r["track"])))
+    rows.sort(key=lambda r: (_controller_order(r["controller"]), r["_order"], _track_order(r["track"])))
     return rows
-
-
-def _ctrl_order(c: str | None) -> tuple:
-    return (CONTROLLERS.index(c), "") if c in CONTROLLERS else (len(CONTROLLERS), str(c))
 
 
 def conditions(rows: Sequence[Mapping]) -> list[str]:
@@ -184,7 +180,7 @@ def condition_table(rows: Sequence[Mapping]) -> list[dict]:
     """Per controller and condition, over the tracks: completion k/n, the median and the worst of
     MLE / RMSE / max steering rate over the completed laps, and the median recovery time."""
     out = []
-    for ctrl in sorted({r["controller"] for r in rows}, key=_ctrl_order):
+    for ctrl in sorted({r["controller"] for r in rows}, key=_controller_order):
         mine = [r for r in rows if r["controller"] == ctrl]
         for cond in conditions(mine):
             cells = [r for r in mine if r["condition"] == cond]
@@ -209,7 +205,7 @@ def breaking_points(rows: Sequence[Mapping]) -> list[dict]:
     still completes every lap, that level and every milder one included (for the steer offset: both
     signs of a magnitude), and the first level at which a lap is lost (None: none within the range)."""
     out = []
-    for ctrl in sorted({r["controller"] for r in rows}, key=_ctrl_order):
+    for ctrl in sorted({r["controller"] for r in rows}, key=_controller_order):
         for key in BREAKING_FAMILIES:
             fam = FAMILY[key]
             cells = [r for r in rows if r["controller"] == ctrl and r["family"] == key and r["level"] is not None]
@@ -257,7 +253,7 @@ def write_heatmaps(rows: Sequence[Mapping], out_dir: str | Path) -> list[Path]:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ctrls = sorted({r["controller"] for r in rows}, key=_ctrl_order)
+    ctrls = sorted({r["controller"] for r in rows}, key=_controller_order)
     conds = conditions(rows)
     tracks = sorted({r["track"] for r in rows}, key=_track_order)
     cell = {(r["controller"], r["condition"], r["track"]): r for r in rows}
@@ -405,7 +401,7 @@ def is_robustness_folder(folder: str | Path) -> bool:
     """Whether a sweep folder holds a robustness study: a cell whose condition is outside the
     paper's (none, D1, D2)."""
     records = collect_records(folder)
-    return any(r.get("results") is not None and str(r.get("perturb")) not in ("none", "D1", "D2", "D1neg")
+    return any(r.get("results") is not None and str(r.get("perturb")) not in (*PERTURBATIONS, "D1neg")
                for r in records)
 
 

@@ -23,7 +23,7 @@ _ROOT = Path(__file__).resolve().parents[1]
 if str(_ROOT) not in sys.path:
     sys.path.insert(0, str(_ROOT))
 
-from glc_torchrl.report import PAPER_CSV, write_report  # noqa: E402
+from glc_torchrl.report import PAPER_CSV, write_study_report  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,18 +45,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: paper CSV {args.paper_csv} does not exist", file=sys.stderr)
         return 2
     try:
-        study = args.study
-        if study == "auto":
-            from glc_torchrl.robustness import is_robustness_folder
-
-            study = "robustness" if is_robustness_folder(args.folder) else "paper"
-        if study == "robustness":
-            from glc_torchrl.robustness import write_robustness_report
-
-            print(f"report: {write_robustness_report(args.folder, out=args.out, figures=not args.no_figures)}")
-            return 0
-        report = write_report(args.folder, out=args.out, paper_csv=args.paper_csv, figures=not args.no_figures,
-                              load_tracks=not args.no_track_files)
+        report = write_study_report(args.folder, args.study, out=args.out, paper_csv=args.paper_csv,
+                                    figures=not args.no_figures, load_tracks=not args.no_track_files)
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

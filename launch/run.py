@@ -159,7 +159,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     return results
 
 
-def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, loop_s=None) -> dict:
+def _write_outputs(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, loop_s: dict) -> dict:
     interrupted = interrupt is not None or error is not None
     trace = recorder.trace(row=0)
     results = _results(cfg, env, trace, policy, wall_s, interrupted, world.reference_of(0), loop_s)
@@ -252,9 +252,7 @@ class _Recorder:
             if self.length[i] < 0 and done[i].any():
                 self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
         if mcap is not None:
-            limit = self.length[0] if self.length[0] >= 0 else self.steps_seen + T
-            for t in range(max(0, min(T, limit - self.steps_seen))):
-                _log_step(mcap, chunk, 0, t)
+            _log_chunk(mcap, chunk, 0, self.steps_seen, self.length[0] if self.length[0] >= 0 else self.steps_seen + T)
         self.chunks.append(chunk)
         self.steps_seen += T
         return T
@@ -264,10 +262,8 @@ class _Recorder:
         seen = 0
         limit = self.length[row] if self.length[row] >= 0 else self.steps_seen
         for chunk in self.chunks:
-            T = chunk["t_s"].shape[1]
-            for t in range(max(0, min(T, limit - seen))):
-                _log_step(mcap, chunk, row, t)
-            seen += T
+            _log_chunk(mcap, chunk, row, seen, limit)
+            seen += chunk["t_s"].shape[1]
 
     def trace(self, row: int) -> dict[str, np.ndarray]:
         if not self.chunks:
@@ -286,6 +282,12 @@ class _Recorder:
             "_reason": int(cat["terminated_reason"][-1]) if n > 0 else 0,
             "_done": bool(self.length[row] >= 0),
         }
+
+
+def _log_chunk(mcap, chunk, row: int, first_step: int, limit: int) -> None:
+    """Row ``row``'s steps of ``chunk`` (its first is step ``first_step`` of the run) before step ``limit``."""
+    for t in range(max(0, min(chunk["t_s"].shape[1], limit - first_step))):
+        _log_step(mcap, chunk, row, t)
 
 
 def _log_step(mcap, chunk, row: int, t: int) -> None:
@@ -319,7 +321,7 @@ def _row_summary(trace: dict, env) -> dict:
             "terminated_reason": reason, "metrics": m}
 
 
-def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, reference, loop_s=None) -> dict:
+def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, reference, loop_s: dict) -> dict:
     m = run_metrics(trace["lateral_error_m"], trace["_is_turn"], trace["steer_cmd"], env.dt_s)
     steps = int(len(trace["t"]))
     reason = _reason_name(trace, interrupted)
@@ -350,17 +352,16 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
 def _loop_timing(policy, wall_s: float, loop_s: dict) -> dict:
     """Where the loop's wall time went, in s: the policy's calls, the online learners' updates, the
     recorder (trace, MCAP) and the rest: the env step and what drives it (Collector or OneFrameDriver); per env step in ms."""
-    loop = loop_s or {"update": 0.0, "record": 0.0, "first_policy_call": 0}
-    in_loop = policy.times_s[int(loop["first_policy_call"]):]
+    in_loop = policy.times_s[int(loop_s["first_policy_call"]):]
     calls, policy_s = len(in_loop), float(sum(in_loop))
-    rest_s = wall_s - policy_s - loop["update"] - loop["record"]
+    rest_s = wall_s - policy_s - loop_s["update"] - loop_s["record"]
     per = (lambda v: 1e3 * v / calls) if calls else (lambda v: None)  # noqa: E731
-    return {"policy_s": policy_s, "learner_update_s": loop["update"], "recorder_s": loop["record"],
+    return {"policy_s": policy_s, "learner_update_s": loop_s["update"], "recorder_s": loop_s["record"],
             "env_and_driver_s": rest_s, "env_and_driver_ms_per_step": per(rest_s),
-            "outside_controller_ms_per_step": per(rest_s + loop["record"])}
+            "outside_controller_ms_per_step": per(rest_s + loop_s["record"])}
 
 
-def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results, loop_s=None) -> dict:
+def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results, loop_s: dict) -> dict:
     """Batched mode: row i is the cell (controller, its track, perturbation and vehicle, plant); its
     results.json and trace.csv go to ``rows/<i>_<track>_<perturb>_<vehicle>/`` as a one-job-per-cell
     run would write them (per-row learner statistics where the policy reports them under

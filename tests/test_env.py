@@ -1,4 +1,3 @@
-import os
 import math
 
 import numpy as np
@@ -127,11 +126,10 @@ def test_rows_on_two_tracks_equal_their_own_envs(stadium_track):
 def test_compiled_observation_equals_eager(stadium_track):
     """env.compile: the observation's geometry through torch.compile drives the same lap as eagerly
     (to the rounding rule: another code path), with an observation perturbation measured twice."""
-    import shutil
-
+    from glc_torchrl.compiling import cxx_on_path
     from numerics import assert_close_across_paths
 
-    if not any(shutil.which(n) for n in (os.environ.get("CXX", ""), "g++", "c++", "clang++") if n):
+    if not cxx_on_path():
         pytest.skip("no C++ compiler for torch.compile")
     runs = []
     for compiled in (False, True):
