@@ -15,9 +15,9 @@ median and p90 over ``--steps`` steps after a warm-up, of ``OnlineGLCLearner`` +
   step compiles, its time is printed below the table (a second process reads torch.compile's disk
   caches and starts faster).
 
-"inference" is the policy call, "GVM update" / "GLC update" the learner's own split of
-``update`` (reading the batch counts to the GVM part), "online step" the wall time of inference +
-update. The yardstick: one plain eager training step (forward, backward, Adam) of a 48-64-64-4 MLP
+"inference" is the policy call, "update" the learner's ``update`` (both networks' gradients and
+Adam steps, one compiled graph; reading the batch included), "online step" the wall time of
+inference + update. The yardstick: one plain eager training step (forward, backward, Adam) of a 48-64-64-4 MLP
 at batch 1, timed in the same run. Throughput: one online step of B learners on B env rows in one
 process (``OnlineGLCLearner(num_learners=B)``, compiled where ``--compiled-throughput``) against B
 sequential single learners (each its policy call and its update), learner-steps/s and their ratio.
@@ -102,7 +102,7 @@ def step_times(learner: OnlineGLCLearner, ro, warmup: int, steps: int) -> dict[s
     """Per-step times (ms) of the policy call and the update on ``ro``'s rows (E = rows)."""
     pol = make_glc_policy(learner)
     T = ro.shape[1]
-    out = {k: [] for k in ("inference", "gvm", "glc", "total")}
+    out = {k: [] for k in ("inference", "update", "total")}
     for i in range(warmup + steps):
         k = i % T
         obs, tr = _obs(ro, k).clone(), ro[:, k:k + 1]
@@ -113,8 +113,7 @@ def step_times(learner: OnlineGLCLearner, ro, warmup: int, steps: int) -> dict[s
         t2 = time.perf_counter()
         if i >= warmup:
             out["inference"].append(1e3 * (t1 - t0))
-            out["gvm"].append(info["gvm_update_ms"])
-            out["glc"].append(info["glc_update_ms"])
+            out["update"].append(info["update_ms"])
             out["total"].append(1e3 * (t2 - t0))
     return {k: np.asarray(x) for k, x in out.items()}
 
@@ -180,8 +179,8 @@ def main() -> None:
     names = {"eager": "OnlineGLCLearner + make_glc_policy, eager (`compile=False`)",
              "compiled": "the same, compiled (`compile=True`; the default where a C++ compiler is found)"}
     print(f"Batch 1, one thread, {args.steps} steps after {args.warmup} warm-up (ms, median / p90):\n")
-    print("| path | inference | GVM update | GLC update | online step |")
-    print("|---|---|---|---|---|")
+    print("| path | inference | update (GVM + GLC) | online step |")
+    print("|---|---|---|---|")
     compile_s = None
     for mode in args.modes:
         learner = make_learner(args.variant, compile=mode == "compiled")
@@ -192,9 +191,9 @@ def main() -> None:
             if failed:
                 print(f"(compiling failed: {failed}; the row is the eager fallback)")
         cell = lambda x: f"{np.median(x):.3f} / {np.percentile(x, 90):.3f}"  # noqa: E731
-        print(f"| {names[mode]} | {cell(r['inference'])} | {cell(r['gvm'])} | {cell(r['glc'])} | {cell(r['total'])} |")
-    print(f"| yardstick: eager training step of a 48-64-64-4 MLP, batch 1 | | | | {mlp_yardstick_ms():.3f} |")
-    print(f"| paper (RTX 3070) | {PAPER_INFERENCE_MS:.0f} | {PAPER_TRAINING_MS:.0f} (training) | | "
+        print(f"| {names[mode]} | {cell(r['inference'])} | {cell(r['update'])} | {cell(r['total'])} |")
+    print(f"| yardstick: eager training step of a 48-64-64-4 MLP, batch 1 | | | {mlp_yardstick_ms():.3f} |")
+    print(f"| paper (RTX 3070) | {PAPER_INFERENCE_MS:.0f} | {PAPER_TRAINING_MS:.0f} (training) | "
           f"{PAPER_INFERENCE_MS + PAPER_TRAINING_MS:.0f} |")
     if compile_s is not None:
         print(f"\ncompiled: {sum(v or 0.0 for v in compile_s.values()):.1f} s compiling in the first step ("

@@ -90,7 +90,7 @@ def test_learner_update_on_collector_batch(stadium_track):
     for k in ("loss_gvm", "loss_glc", "gvm_position_rmse_m"):
         assert info[k].shape == (1,) and math.isfinite(float(info[k][0])), k
     assert int(info["num_valid_gvm"][0]) == 10
-    assert bool(info["gvm_updated"][0]) and info["gvm_update_ms"] > 0 and info["glc_update_ms"] > 0
+    assert bool(info["gvm_updated"][0]) and info["update_ms"] > 0
     assert not torch.equal(before, learner.weights["glc"])
     assert all(torch.equal(a, b) for a, b in zip(glc.parameters(), _nets()[1].parameters()))  # the template: untouched
     # the gate: a huge epsilon freezes the GVM
@@ -180,7 +180,7 @@ def test_controller_glc_runs_in_the_collector_and_learns_online(tmp_path, tracks
     off = run(_glc_cfg(["controller.online=false"]), tmp_path / "off")
     assert on["steps"] > 0 and on["gvm"]["updates"] == on["steps"] and off["gvm"]["updates"] == 0
     assert on["gvm"]["position_rmse_m"] > 0
-    for key in ("glc_inference_ms_p50", "glc_update_ms_p50", "gvm_update_ms_p50"):
+    for key in ("glc_inference_ms_p50", "online_update_ms_p50"):
         assert on["timing"][key] is not None
     # The same pre-trained start; only online learning differs, and it changes the driving.
     trace_on = (tmp_path / "on" / "results.json").read_text()

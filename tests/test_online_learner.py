@@ -21,8 +21,9 @@ from envs.track_env import TrackEnv
 from glc_torchrl.controllers import compose, make_pid
 from glc_torchrl.controllers.glc import GLC_VARIANTS, GraphLateralController, OnlineGLCLearner, make_glc_policy
 from glc_torchrl.controllers.online import OnlineLearningPolicy
-from glc_torchrl.learning import StackedAdam
-from glc_torchrl.compiling import MaybeCompiled
+from glc_torchrl.learning import NETS, StackedAdam
+from glc_torchrl.learning.stacked_adam import BETAS
+from glc_torchrl.compiling import MaybeCompiled, cxx_on_path
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
 from glc_torchrl.reference import build_reference
@@ -129,6 +130,42 @@ def test_batched_learners_equal_separate_runs(stadium_track, pretrained, variant
             assert_close_across_paths(m, m1, steps=GRAD_STAGES + k, dtype=F32, msg=f"row {e} {net} exp_avg")
             assert_close_across_paths(v, v1, steps=2 * GRAD_STAGES + k, dtype=F32, msg=f"row {e} {net} exp_avg_sq")
         assert differs_across_paths(snap1["glc"][0][0], base.weights["glc"][0], steps=k, dtype=F32)  # it learned
+
+
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.skipif(
+    not cxx_on_path(), reason="the compiled form needs a C++ compiler for torch.compile"))])
+def test_stacked_adam_is_torch_optims_adam_per_learner(compiled):
+    """StackedAdam's rows step as E torch.optim.Adam optimisers would, a learner that skips keeping
+    its weights, moments and step count; both forms of the step (eager: the active rows only;
+    compiled, as in the online step: every row, then the inactive put back; ~10 s to compile)."""
+    from glc_torchrl.learning.stacked_adam import adam_step_
+
+    step = torch.compile(adam_step_, dynamic=False) if compiled else adam_step_
+    torch.manual_seed(0)
+    E, P = 3, 50
+    w = torch.randn(E, P)
+    stacked = StackedAdam(w, 1e-2)
+    refs = [torch.nn.Parameter(w[e].clone()) for e in range(E)]
+    opts = [torch.optim.Adam([r], lr=1e-2) for r in refs]
+    pattern = [[True, True, False], [False, True, False], [True, True, True], [True, False, True]]
+    for active in pattern:
+        g = torch.randn(E, P)
+        step(w, g, stacked.state, torch.tensor(active))
+        for e in range(E):
+            if active[e]:
+                refs[e].grad = g[e].clone()
+                opts[e].step()
+    assert stacked.steps.tolist() == [3, 3, 2]
+    m, v = stacked.moments()
+    for e in range(E):
+        assert_close_across_paths(w[e], refs[e].detach(), steps=4, dtype=F32, scale=3.0, msg=f"row {e}")
+        assert_close_across_paths(m[e], opts[e].state[refs[e]]["exp_avg"], steps=4, dtype=F32, scale=3.0)
+        assert_close_across_paths(v[e], opts[e].state[refs[e]]["exp_avg_sq"], steps=4, dtype=F32, scale=9.0)
+    # its state_dict is torch.optim.Adam's layout (a row that never stepped has no entry) and loads back
+    fresh = StackedAdam(w.clone(), 1.0)
+    fresh.load_state_dict(stacked.state_dict())
+    assert fresh.lr == 1e-2 and torch.equal(fresh.steps, stacked.steps)
+    assert torch.equal(fresh.moments()[1], stacked.moments()[1])
 
 
 def _transition_rows(track, steps=4):
@@ -238,7 +275,7 @@ def test_policy_rows_and_run_stats(stadium_track, pretrained):
     stats = wrapper.run_stats()
     assert [r["updates"] for r in stats["gvm"]["rows"]] == [3, 3, 2]
     assert stats["gvm"]["updates"] == 3 and stats["glc"]["learners"] == 3
-    assert stats["timing"]["glc_inference_ms_p50"] > 0 and stats["timing"]["gvm_update_ms_p50"] > 0
+    assert stats["timing"]["glc_inference_ms_p50"] > 0 and stats["timing"]["online_update_ms_p50"] > 0
     assert stats["gvm"]["position_rmse_m"] > 0
 
 
@@ -316,23 +353,32 @@ def test_a_toy_glc_error_compiled_equals_eager(stadium_track):
 @pytest.mark.slow
 @pytest.mark.parametrize("E", [1, 3])
 def test_compiled_gradients_equal_eager_gradients(stadium_track, E):
-    """One gradient call of the compiled step against the eager one, element by element, for one
-    learner and for three (a toy error: the GLC loss of a subclass). Weights after Adam cannot show
-    a wrong gradient (Adam's first steps are about lr x sign(g)); the gradients themselves can."""
+    """One call of the compiled online step against the eager one, gradients element by element,
+    for one learner and for three (a toy error: the GLC loss of a subclass). Weights after Adam
+    cannot show a wrong gradient (Adam's first steps are about lr x sign(g)); the first moment
+    after a first step can: it is (1 - beta1) g. One network steps at a time (``trained``), so
+    both paths take the GLC gradient through the same GVM."""
     ro = _env(stadium_track, list(range(E)) if E > 1 else [0]).rollout(
         3, compose(StanleySine(), make_pid()), break_when_any_done=False)
     eager, comp = _learner("improved", E=E, loss=ToyLoss), _learner("improved", E=E, loss=ToyLoss, compile=True)
     batch = ro[:, 2:3] if E > 1 else ro[:, 2]
     rows = eager._rows(batch, None)
-    for net, args in (("gvm", (eager.weights["gvm"], rows)),
-                      ("glc", (eager.weights["glc"], eager.weights["gvm"], rows))):
-        g_e, out_e = eager._fns[net](*args)
-        g_c, out_c = comp._fns[net](*args)
-        assert comp.compiled[net].failed is None, comp.compiled[net].failed
+    for net, trained in (("gvm", [True, False]), ("glc", [False, True])):
+        outs, grads = [], []
+        for learner in (eager, comp):
+            w = {n: eager.weights[n].clone() for n in NETS}
+            adam = {n: {k: v.clone() if k == "lr" else torch.zeros_like(v) for k, v in eager.optimizers[n].state.items()}
+                    for n in NETS}  # fresh moments: exp_avg after the step is (1 - beta1) g
+            outs.append(learner._fns["update"](w["gvm"], w["glc"], adam["gvm"], adam["glc"], rows, eager.gvm_epsilon,
+                                               torch.tensor(trained)))
+            grads.append(adam[net]["exp_avg"] / (1 - BETAS[0]))
+        assert comp.compiled["update"].failed is None, comp.compiled["update"].failed
+        (out_e, out_c), (g_e, g_c) = outs, grads
+        assert bool(out_e[f"{net}_updated"].all()) and torch.equal(out_c[f"{net}_updated"], out_e[f"{net}_updated"])
         for e in range(E):
-            assert_close_across_paths(g_c[e], g_e[e], steps=GRAD_STAGES, dtype=F32,
+            assert_close_across_paths(g_c[e], g_e[e], steps=GRAD_STAGES + 1, dtype=F32,
                                       scale=float(g_e[e].abs().max()), msg=f"{net} gradient of learner {e}")
-        assert_close_across_paths(out_c[f"loss_{net}"], out_e[f"loss_{net}"], steps=LOSS_STAGES, dtype=F32)
+        assert_close_across_paths(out_c[net][f"loss_{net}"], out_e[net][f"loss_{net}"], steps=LOSS_STAGES, dtype=F32)
 
 
 class _Scaled:
@@ -370,10 +416,10 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(stadium_track):
 
     for c in comp.compiled.values():
         c.compiled = fail
-    with pytest.warns(RuntimeWarning, match="compiling the GVM update failed"):
+    with pytest.warns(RuntimeWarning, match="compiling the online update failed"):
         for k in range(2):
             a, b = eager.update(ro[:, k]), comp.update(ro[:, k])
-    assert isinstance(comp.compiled["gvm"].failed, RuntimeError)
+    assert isinstance(comp.compiled["update"].failed, RuntimeError)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         comp.update(ro[:, 2])  # warned once

@@ -53,7 +53,7 @@ class OnlineLearningPolicy(TimedModule):
             return
         all_on = bool(self.active.all())
         out = self.learner.update(batch, row_mask=None if all_on else self.active)
-        self.updates.append({"gvm_update_ms": out["gvm_update_ms"], "glc_update_ms": out["glc_update_ms"]})
+        self.updates.append({"update_ms": out["update_ms"]})
         rmse, prior = out["gvm_position_rmse_m"].tolist(), out["prior_position_rmse_m"].tolist()
         stepped = out["gvm_updated"].tolist()
         for e, on in enumerate(self.active.tolist()):
@@ -88,7 +88,7 @@ class OnlineLearningPolicy(TimedModule):
                     "prior_position_rmse_m": rms([v for r in self._rows_prior for v in r]),
                     "updates": len(self.updates), "gvm_steps": int(sum(self._rows_gvm_steps)), "rows": rows},
             "timing": {"glc_inference_ms_p50": float(np.median(infer_ms)) if infer_ms.size else None,
-                       "glc_update_ms_p50": p50("glc_update_ms"), "gvm_update_ms_p50": p50("gvm_update_ms")},
+                       "online_update_ms_p50": p50("update_ms")},
         }
 
 

@@ -4,9 +4,9 @@ One code path for any E >= 1 (``num_learners``). The weights of the E GVMs and t
 ``[E, P]`` tensors (``FlatLayout``); learner e's losses are the LossModules of
 ``glc_torchrl.objectives`` called with its row of weights (``torch.func.functional_call``); the E
 learners are that call under ``torch.func.vmap`` (``over_learners``; one learner: the same call on
-its slice); gradients come from autograd (``torch.func.grad``); the optimiser is
-``torch.optim.Adam`` over the rows of the stacked weights (``StackedAdam``: E independent Adams, a
-learner that skips keeps its moments and step count).
+its slice); gradients come from autograd (``torch.func.grad``); the optimiser is torch.optim's
+Adam over the rows of the stacked weights (``StackedAdam``: E independent Adams, a learner that
+skips keeps its moments and step count).
 
 One online step (``update``) for the transitions of step k (learner e reads its own rows):
 
@@ -15,9 +15,11 @@ One online step (``update``) for the transitions of step k (learner e reads its 
 2. GLC: e_c through the just-updated GVM (its weights detached: the GLC step never moves the GVM),
    its gradient, one Adam step of the learners with a valid row.
 
-``steer(rows)`` is the policy's forward (no gradient). With ``compile=True`` the three functions
-(steer, GVM gradient, GLC gradient) run through ``torch.compile``; where compiling fails (no C++
-compiler, an unsupported platform) they fall back to the same eager functions with one warning.
+Both steps and both Adam updates are one function (``_online_step``), compiled with ``compile=True``
+into one graph (the Adam steps are torch.optim's functional Adam, ``StackedAdam``).
+``steer(rows)`` is the policy's forward (no gradient), compiled as a graph of its own. Where
+compiling fails (no C++ compiler, an unsupported platform) both fall back to the same eager
+functions with one warning.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from glc_torchrl.compiling import MaybeCompiled, compiler_available
-from glc_torchrl.learning.stacked_adam import StackedAdam
+from glc_torchrl.learning.stacked_adam import StackedAdam, adam_step_
 from glc_torchrl.learning.stacked_weights import FlatLayout
 from glc_torchrl.models.glc import GraphLateralController
 from glc_torchrl.models.gvm import GraphVehicleModel
@@ -181,11 +183,23 @@ class OnlineGLCLearner:
     def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
         return grads_over_learners(self._glc_terms, self.E)(w_glc, w_gvm, rows)
 
-    def _gvm_grads_in_graph(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return grads_over_learners(self._gvm_terms, self.E, in_graph=True)(w_gvm, rows)
+    def _online_step(self, w_gvm: Tensor, w_glc: Tensor, adam_gvm: dict, adam_glc: dict, rows: Mapping,
+                     gvm_epsilon: Tensor, trained: Tensor, in_graph: bool = False) -> dict[str, Any]:
+        """One online step of the E learners, in place on their weights and Adam states: GVM gradient,
+        its gated Adam step, GLC gradient through the updated GVM, its Adam step. ``trained`` [2]
+        bool: (train_gvm, train_glc). Returns each network's loss terms (``gvm``, ``glc``) and which
+        learners stepped (``gvm_updated``, ``glc_updated`` [E]). Compiled as one graph
+        (``in_graph``): gradients, gates and both Adam steps (``adam_step_``) in one call."""
+        g_m, out_m = grads_over_learners(self._gvm_terms, self.E, in_graph)(w_gvm, rows)
+        stepped_m = (out_m["num_valid"] > 0) & (out_m["position_rmse_m"].double() > gvm_epsilon) & trained[0]
+        adam_step_(w_gvm, g_m, adam_gvm, stepped_m)
+        g_c, out_c = grads_over_learners(self._glc_terms, self.E, in_graph)(w_glc, w_gvm, rows)
+        stepped_c = (out_c["num_valid"] > 0) & trained[1]
+        adam_step_(w_glc, g_c, adam_glc, stepped_c)
+        return {"gvm": out_m, "glc": out_c, "gvm_updated": stepped_m, "glc_updated": stepped_c}
 
-    def _glc_grads_in_graph(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return grads_over_learners(self._glc_terms, self.E, in_graph=True)(w_glc, w_gvm, rows)
+    def _online_step_in_graph(self, *args) -> dict[str, Any]:
+        return self._online_step(*args, in_graph=True)
 
     def _steer_all(self, w_glc: Tensor, rows: Mapping) -> Tensor:
         def one(w, r):
@@ -197,11 +211,10 @@ class OnlineGLCLearner:
         """Run ``steer`` and ``update`` through ``torch.compile`` (``enabled=False``: eagerly)."""
         if not enabled:
             self.compiled: dict[str, MaybeCompiled] = {}
-            self._fns: dict[str, Callable] = {"steer": self._steer_all, "gvm": self._gvm_grads, "glc": self._glc_grads}
+            self._fns: dict[str, Callable] = {"steer": self._steer_all, "update": self._online_step}
             return
         self.compiled = {"steer": MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
-                         "gvm": MaybeCompiled(self._gvm_grads_in_graph, self._gvm_grads, "GVM update"),
-                         "glc": MaybeCompiled(self._glc_grads_in_graph, self._glc_grads, "GLC update")}
+                         "update": MaybeCompiled(self._online_step_in_graph, self._online_step, "online update")}
         self._fns = dict(self.compiled)
 
     # ------------------------------------------------------------------ the public steps
@@ -224,26 +237,21 @@ class OnlineGLCLearner:
         ``row_mask`` [E] bool: learners to leave out (e.g. envs whose episode ended). Returns
         per-learner tensors [E] (``loss_gvm``, ``loss_glc``, ``gvm_position_rmse_m``,
         ``prior_position_rmse_m``, ``glc_position_error_m``, ``gvm_updated``, ``glc_updated``) and
-        the wall times of the GVM and the GLC part in ms (floats, reading the batch counted to the GVM).
+        ``update_ms``, the step's wall time (float; reading the batch included).
         """
         t0 = time.perf_counter()
         rows = self._rows(batch, row_mask)
-        g, out_m = self._fns["gvm"](self.weights["gvm"], rows)
-        rmse = out_m["position_rmse_m"].double()
-        stepped_m = (out_m["num_valid"] > 0) & (rmse > self.gvm_epsilon) & self.train_gvm
-        self.optimizers["gvm"].step(g, stepped_m)
-        t1 = time.perf_counter()
-        g, out_c = self._fns["glc"](self.weights["glc"], self.weights["gvm"], rows)
-        stepped_c = (out_c["num_valid"] > 0) & self.train_glc
-        self.optimizers["glc"].step(g, stepped_c)
-        t2 = time.perf_counter()
+        trained = torch.tensor([self.train_gvm, self.train_glc])
+        step = self._fns["update"](self.weights["gvm"], self.weights["glc"], self.optimizers["gvm"].state,
+                                   self.optimizers["glc"].state, rows, self.gvm_epsilon, trained)
+        out_m, out_c, stepped_m, stepped_c = step["gvm"], step["glc"], step["gvm_updated"], step["glc_updated"]
         self.num_updates += 1
         self.num_gvm_steps += stepped_m.to(torch.int64)
         return {"loss_gvm": out_m["loss_gvm"].detach(), "loss_glc": out_c["loss_glc"].detach(),
                 "gvm_position_rmse_m": out_m["position_rmse_m"], "prior_position_rmse_m": out_m["prior_position_rmse_m"],
                 "glc_position_error_m": out_c["position_error_m"], "gvm_updated": stepped_m, "glc_updated": stepped_c,
                 "num_valid_gvm": out_m["num_valid"], "num_valid_glc": out_c["num_valid"],
-                "gvm_update_ms": 1e3 * (t1 - t0), "glc_update_ms": 1e3 * (t2 - t1)}
+                "update_ms": 1e3 * (time.perf_counter() - t0)}
 
     def train_step(self, net: str, batch: TensorDictBase) -> dict[str, Tensor]:
         """One Adam step of ``net`` ("gvm" or "glc") on ``batch`` (eager; pre-training's minibatches)."""

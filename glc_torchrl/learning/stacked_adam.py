@@ -1,11 +1,22 @@
-"""``torch.optim.Adam`` over the ``[E, P]`` weights of E learners, with learners that skip a step.
+"""``torch.optim``'s Adam over the ``[E, P]`` weights of E learners, with learners that skip a step.
 
-Adam is element-wise, so E learners' Adams are one ``torch.optim.Adam`` whose parameters are the E
-rows of the stacked ``[E, P]`` weights (views: the optimiser updates the stacked tensor in place).
-Each row is a parameter of its own, so each learner has its own moments and its own step count
-(Adam's bias correction depends on it), and a learner that skips an update (its epsilon gate, no
-valid row, an ended episode) is a row whose ``.grad`` is None: ``torch.optim`` leaves it, its
-moments and its count as they were. The fused implementation updates all rows in one kernel.
+Adam is element-wise, so E learners' Adams are one Adam whose parameters are the E rows of the
+stacked ``[E, P]`` weights. Each row has its own moments and its own step count (Adam's bias
+correction depends on it), held stacked: ``exp_avg`` / ``exp_avg_sq`` ``[E, P]``, ``step`` ``[E]``.
+A learner that skips an update (its epsilon gate, no valid row, an ended episode) keeps its weights,
+moments and count as they were.
+
+The update is ``torch.optim.adam.adam``, torch.optim's functional Adam (the maths ``torch.optim.Adam``
+runs), on the rows as a list of views:
+
+- eagerly, on the rows that step (the fused CPU/CUDA kernel, the one ``torch.optim.Adam(fused=True)``
+  runs: the same numbers as that optimiser);
+- inside ``torch.compile`` (``torch.compiler.is_compiling()``), on the whole ``[E, P]`` tensors at
+  once with the step counts as ``[E, 1]`` (each row's bias correction broadcast over its row), then
+  the rows that skip are put back with ``torch.where``: which learners step is data (the GVM's
+  gate), and a graph cannot choose its inputs by data. ``torch.optim.Adam.step`` itself breaks a
+  graph on purpose, so the online step calls the functional form, which compiles into the step's
+  graph. Both forms are tested against E ``torch.optim.Adam`` optimisers.
 """
 from __future__ import annotations
 
@@ -13,14 +24,21 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from torch.optim.adam import adam
 
-__all__ = ["StackedAdam"]
+__all__ = ["StackedAdam", "BETAS", "EPS"]
+
+#: torch.optim.Adam's defaults
+BETAS, EPS = (0.9, 0.999), 1e-8
 
 
 class StackedAdam:
-    """Adam (``torch.optim.Adam``, ``lr``, default betas / eps) of the rows of ``weights`` [E, P].
+    """Adam (torch.optim's, ``lr``, default betas / eps) of the rows of ``weights`` [E, P].
 
-    ``weights`` is updated in place; ``steps`` [E] (int64) counts each learner's own steps.
+    ``weights`` is updated in place. ``state`` holds the tensors a step reads and writes (passed
+    into compiled graphs as inputs): ``exp_avg``, ``exp_avg_sq`` [E, P], ``step`` [E] (float32, as
+    torch.optim keeps it) and ``lr`` (a 0-d tensor: a compiled graph reads it, so a new rate needs
+    no new graph).
     """
 
     def __init__(self, weights: Tensor, lr: float):
@@ -28,51 +46,81 @@ class StackedAdam:
             raise ValueError(f"StackedAdam: weights must be [E, P], got shape {tuple(weights.shape)}")
         self.weights = weights
         self.lr = float(lr)
-        self.rows = list(weights.detach().unbind(0))  # learner e's parameter: a view of row e
-        # fused: one C++ kernel for the whole update (torch.optim's own; the same maths)
-        self.opt = torch.optim.Adam(self.rows, lr=self.lr, fused=weights.device.type in ("cpu", "cuda"))
+        E = weights.shape[0]
+        self.state: dict[str, Tensor] = {
+            "exp_avg": torch.zeros_like(weights), "exp_avg_sq": torch.zeros_like(weights),
+            "step": torch.zeros(E, dtype=torch.float32, device=weights.device),
+            "lr": torch.tensor(self.lr, dtype=torch.float64, device=weights.device)}
 
     def step(self, grad: Tensor, active: Tensor) -> None:
         """One Adam step of the learners where ``active`` [E] (bool) is True, with ``grad`` [E, P]."""
-        flags = active.reshape(-1).tolist()
-        if not any(flags):
-            return
-        grads = grad.detach().to(self.weights.dtype).unbind(0)
-        for row, g, on in zip(self.rows, grads, flags):
-            row.grad = g if on else None
-        self.opt.step()
-        for row in self.rows:
-            row.grad = None
+        adam_step_(self.weights, grad, self.state, active)
 
     @property
     def steps(self) -> Tensor:
         """[E] int64: the Adam steps each learner has taken."""
-        return torch.tensor([int(self.opt.state[r]["step"]) if r in self.opt.state else 0 for r in self.rows],
-                            dtype=torch.int64)
+        return self.state["step"].to(torch.int64)
 
     def moments(self) -> tuple[Tensor, Tensor]:
-        """(exp_avg, exp_avg_sq) [E, P] (zeros for a learner that has not stepped)."""
-        def stacked(key):
-            return torch.stack([self.opt.state[r][key] if r in self.opt.state else torch.zeros_like(r)
-                                for r in self.rows])
-
-        return stacked("exp_avg"), stacked("exp_avg_sq")
+        """(exp_avg, exp_avg_sq) [E, P] (copies; zeros for a learner that has not stepped)."""
+        return self.state["exp_avg"].clone(), self.state["exp_avg_sq"].clone()
 
     def repeated(self, num_learners: int, weights: Tensor) -> "StackedAdam":
         """An optimiser of ``weights`` [num_learners, P] whose every learner has learner 0's state."""
         new = StackedAdam(weights, self.lr)
-        first = self.opt.state_dict()["state"].get(0)
-        if first is not None:
-            adam = new.opt.state_dict()
-            adam["state"] = {i: {k: v.clone() for k, v in first.items()} for i in range(num_learners)}
-            new.opt.load_state_dict(adam)
+        for k in ("exp_avg", "exp_avg_sq", "step"):
+            new.state[k].copy_(self.state[k][:1].expand_as(new.state[k]))
         return new
 
     def state_dict(self) -> dict[str, Any]:
-        return {"lr": self.lr, "adam": self.opt.state_dict()}
+        """``{"lr", "adam"}``, ``adam`` in ``torch.optim.Adam.state_dict``'s layout (row e is parameter
+        e; a row that has not stepped has no entry, as in torch.optim)."""
+        group = {"lr": self.lr, "betas": BETAS, "eps": EPS, "weight_decay": 0.0, "amsgrad": False,
+                 "params": list(range(self.weights.shape[0]))}
+        rows = {e: {"step": self.state["step"][e].clone(), "exp_avg": self.state["exp_avg"][e].clone(),
+                    "exp_avg_sq": self.state["exp_avg_sq"][e].clone()}
+                for e in range(self.weights.shape[0]) if float(self.state["step"][e]) > 0}
+        return {"lr": self.lr, "adam": {"state": rows, "param_groups": [group]}}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.lr = float(state["lr"])
-        self.opt.load_state_dict(state["adam"])
-        for g in self.opt.param_groups:
-            g["lr"] = self.lr
+        self.state["lr"].fill_(self.lr)
+        rows = state["adam"]["state"]
+        with torch.no_grad():
+            for k in ("exp_avg", "exp_avg_sq", "step"):
+                self.state[k].zero_()
+            for e, row in rows.items():
+                for k in ("exp_avg", "exp_avg_sq", "step"):
+                    self.state[k][int(e)] = torch.as_tensor(row[k])
+
+
+def adam_step_(weights: Tensor, grad: Tensor, state: dict[str, Tensor], active: Tensor) -> None:
+    """In place: one Adam step (``torch.optim.adam.adam``) of the rows of ``weights`` [E, P] where
+    ``active`` [E] is True, with ``grad`` [E, P] and the ``StackedAdam.state`` tensors ``state``.
+    Eagerly the active rows step (fused kernel); inside torch.compile every row steps and the
+    inactive ones are put back (no data-dependent choice of rows; eagerly torch.optim reads a step
+    count as one number, so that form runs only in a graph)."""
+    grad = grad.detach().to(weights.dtype)
+    names = ("exp_avg", "exp_avg_sq", "step")
+    kw = dict(amsgrad=False, beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS, maximize=False)
+    if not torch.compiler.is_compiling():
+        on = [e for e, a in enumerate(active.reshape(-1).tolist()) if a]
+        if on:
+            fused = weights.device.type in ("cpu", "cuda")
+            adam([weights[e] for e in on], [grad[e] for e in on], *([state[k][e] for e in on] for k in names[:2]),
+                 [], [state["step"][e] for e in on], fused=fused, foreach=False if not fused else None,
+                 lr=float(state["lr"]), **kw)
+        return
+    # Inside a graph: one Adam of the whole [E, P] tensors, each row's own step count broadcast
+    # over its weights ([E, 1]: the bias corrections are per row), then the skipping rows put back.
+    # Row views as E parameters would be the literal form, but a graph that mutates E views of
+    # one input copies the whole input per view (E^2 work: 0.9 s a step at E = 64).
+    old = {k: state[k].clone() for k in names}
+    old_w = weights.clone()
+    adam([weights], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"].unsqueeze(1)],
+         foreach=False, lr=state["lr"], **kw)
+    keep = active.reshape(-1)
+    weights.copy_(torch.where(keep[:, None], weights, old_w))
+    for k in names[:2]:
+        state[k].copy_(torch.where(keep[:, None], state[k], old[k]))
+    state["step"].copy_(torch.where(keep, state["step"], old["step"]))
