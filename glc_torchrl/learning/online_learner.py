@@ -177,11 +177,11 @@ class OnlineGLCLearner:
         return out["loss_glc"], out
 
     # ------------------------------------------------------------------ E learners (over_learners)
-    def _gvm_grads(self, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return grads_over_learners(self._gvm_terms, self.E)(w_gvm, rows)
+    def _gvm_grads(self, w_gvm: Tensor, rows: Mapping, in_graph: bool = False) -> tuple[Tensor, dict]:
+        return grads_over_learners(self._gvm_terms, self.E, in_graph)(w_gvm, rows)
 
-    def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping) -> tuple[Tensor, dict]:
-        return grads_over_learners(self._glc_terms, self.E)(w_glc, w_gvm, rows)
+    def _glc_grads(self, w_glc: Tensor, w_gvm: Tensor, rows: Mapping, in_graph: bool = False) -> tuple[Tensor, dict]:
+        return grads_over_learners(self._glc_terms, self.E, in_graph)(w_glc, w_gvm, rows)
 
     def _online_step(self, w_gvm: Tensor, w_glc: Tensor, adam_gvm: dict, adam_glc: dict, rows: Mapping,
                      gvm_epsilon: Tensor, trained: Tensor, in_graph: bool = False) -> dict[str, Any]:
@@ -190,10 +190,10 @@ class OnlineGLCLearner:
         bool: (train_gvm, train_glc). Returns each network's loss terms (``gvm``, ``glc``) and which
         learners stepped (``gvm_updated``, ``glc_updated`` [E]). Compiled as one graph
         (``in_graph``): gradients, gates and both Adam steps (``adam_step_``) in one call."""
-        g_m, out_m = grads_over_learners(self._gvm_terms, self.E, in_graph)(w_gvm, rows)
+        g_m, out_m = self._gvm_grads(w_gvm, rows, in_graph)
         stepped_m = (out_m["num_valid"] > 0) & (out_m["position_rmse_m"].double() > gvm_epsilon) & trained[0]
         adam_step_(w_gvm, g_m, adam_gvm, stepped_m)
-        g_c, out_c = grads_over_learners(self._glc_terms, self.E, in_graph)(w_glc, w_gvm, rows)
+        g_c, out_c = self._glc_grads(w_glc, w_gvm, rows, in_graph)
         stepped_c = (out_c["num_valid"] > 0) & trained[1]
         adam_step_(w_glc, g_c, adam_glc, stepped_c)
         return {"gvm": out_m, "glc": out_c, "gvm_updated": stepped_m, "glc_updated": stepped_c}

@@ -7,7 +7,7 @@ A learner that skips an update (its epsilon gate, no valid row, an ended episode
 moments and count as they were.
 
 The update is ``torch.optim.adam.adam``, torch.optim's functional Adam (the maths ``torch.optim.Adam``
-runs), on the rows as a list of views:
+runs):
 
 - eagerly, on the rows that step (the fused CPU/CUDA kernel, the one ``torch.optim.Adam(fused=True)``
   runs: the same numbers as that optimiser);
@@ -26,10 +26,12 @@ import torch
 from torch import Tensor
 from torch.optim.adam import adam
 
-__all__ = ["StackedAdam", "BETAS", "EPS"]
+__all__ = ["StackedAdam", "adam_step_", "BETAS", "EPS", "ROW_STATE"]
 
 #: torch.optim.Adam's defaults
 BETAS, EPS = (0.9, 0.999), 1e-8
+#: the per-learner state a step reads and writes (``StackedAdam.state`` also holds ``lr``)
+ROW_STATE = ("exp_avg", "exp_avg_sq", "step")
 
 
 class StackedAdam:
@@ -68,7 +70,7 @@ class StackedAdam:
     def repeated(self, num_learners: int, weights: Tensor) -> "StackedAdam":
         """An optimiser of ``weights`` [num_learners, P] whose every learner has learner 0's state."""
         new = StackedAdam(weights, self.lr)
-        for k in ("exp_avg", "exp_avg_sq", "step"):
+        for k in ROW_STATE:
             new.state[k].copy_(self.state[k][:1].expand_as(new.state[k]))
         return new
 
@@ -77,8 +79,7 @@ class StackedAdam:
         e; a row that has not stepped has no entry, as in torch.optim)."""
         group = {"lr": self.lr, "betas": BETAS, "eps": EPS, "weight_decay": 0.0, "amsgrad": False,
                  "params": list(range(self.weights.shape[0]))}
-        rows = {e: {"step": self.state["step"][e].clone(), "exp_avg": self.state["exp_avg"][e].clone(),
-                    "exp_avg_sq": self.state["exp_avg_sq"][e].clone()}
+        rows = {e: {k: self.state[k][e].clone() for k in ROW_STATE}
                 for e in range(self.weights.shape[0]) if float(self.state["step"][e]) > 0}
         return {"lr": self.lr, "adam": {"state": rows, "param_groups": [group]}}
 
@@ -87,10 +88,9 @@ class StackedAdam:
         self.state["lr"].fill_(self.lr)
         rows = state["adam"]["state"]
         with torch.no_grad():
-            for k in ("exp_avg", "exp_avg_sq", "step"):
+            for k in ROW_STATE:
                 self.state[k].zero_()
-            for e, row in rows.items():
-                for k in ("exp_avg", "exp_avg_sq", "step"):
+                for e, row in rows.items():
                     self.state[k][int(e)] = torch.as_tensor(row[k])
 
 
@@ -101,26 +101,22 @@ def adam_step_(weights: Tensor, grad: Tensor, state: dict[str, Tensor], active: 
     inactive ones are put back (no data-dependent choice of rows; eagerly torch.optim reads a step
     count as one number, so that form runs only in a graph)."""
     grad = grad.detach().to(weights.dtype)
-    names = ("exp_avg", "exp_avg_sq", "step")
+    m, v, step = (state[k] for k in ROW_STATE)
     kw = dict(amsgrad=False, beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS, maximize=False)
     if not torch.compiler.is_compiling():
         on = [e for e, a in enumerate(active.reshape(-1).tolist()) if a]
         if on:
             fused = weights.device.type in ("cpu", "cuda")
-            adam([weights[e] for e in on], [grad[e] for e in on], *([state[k][e] for e in on] for k in names[:2]),
-                 [], [state["step"][e] for e in on], fused=fused, foreach=False if not fused else None,
-                 lr=float(state["lr"]), **kw)
+            adam(*([t[e] for e in on] for t in (weights, grad, m, v)), [], [step[e] for e in on], fused=fused,
+                 foreach=False if not fused else None, lr=float(state["lr"]), **kw)
         return
     # Inside a graph: one Adam of the whole [E, P] tensors, each row's own step count broadcast
     # over its weights ([E, 1]: the bias corrections are per row), then the skipping rows put back.
     # Row views as E parameters would be the literal form, but a graph that mutates E views of
     # one input copies the whole input per view (E^2 work: 0.9 s a step at E = 64).
-    old = {k: state[k].clone() for k in names}
-    old_w = weights.clone()
-    adam([weights], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"].unsqueeze(1)],
-         foreach=False, lr=state["lr"], **kw)
+    stepped = (weights, m, v, step)
+    before = [t.clone() for t in stepped]
+    adam([weights], [grad], [m], [v], [], [step.unsqueeze(1)], foreach=False, lr=state["lr"], **kw)
     keep = active.reshape(-1)
-    weights.copy_(torch.where(keep[:, None], weights, old_w))
-    for k in names[:2]:
-        state[k].copy_(torch.where(keep[:, None], state[k], old[k]))
-    state["step"].copy_(torch.where(keep, state["step"], old["step"]))
+    for t, b in zip(stepped, before):
+        t.copy_(torch.where(keep.reshape(-1, *[1] * (t.dim() - 1)), t, b))
