@@ -66,26 +66,28 @@ class RowCell:
     track: str
     vehicle: str
     perturb: Any
+    seed: int | None = None  # the controller's seed (run.rows.seed); None: controller.seed
 
     @property
     def perturb_label(self) -> str:
         return label_of(self.perturb)
 
     def dirname(self, i: int) -> str:
-        return f"{i}_{self.track}_{dirname_of(self.perturb)}_{self.vehicle}"
+        return f"{i}_{self.track}_{dirname_of(self.perturb)}_{self.vehicle}" + ("" if self.seed is None else f"_s{self.seed}")
 
 
 def row_cells(cfg) -> list[RowCell]:
-    """The cells of ``run.rows`` (their product: tracks, then vehicles, then perturbations; an empty
-    list takes the run's own option); [] when the run is not batched."""
+    """The cells of ``run.rows`` (their product: tracks, then vehicles, then perturbations, then
+    seeds; an empty list takes the run's own option); [] when the run is not batched."""
     rows = cfg.run.get("rows") or {}
-    tracks, vehicles, perturbs = (list(rows.get(k) or []) for k in ("track", "vehicle", "perturb"))
-    if not (tracks or vehicles or perturbs):
+    tracks, vehicles, perturbs, seeds = (list(rows.get(k) or []) for k in ("track", "vehicle", "perturb", "seed"))
+    if not (tracks or vehicles or perturbs or seeds):
         return []
     if tracks and cfg.track.get("path"):
         raise ValueError("run.rows.track takes track names; drop track.path (a track file is one run's track)")
-    return [RowCell(str(t), str(v), str(p) if perturbs else cfg.perturb)
-            for t, v, p in product(tracks or [cfg.track.name], vehicles or [cfg.vehicle.name], perturbs or [None])]
+    return [RowCell(str(t), str(v), str(p) if perturbs else cfg.perturb, None if sd is None else int(sd))
+            for t, v, p, sd in product(tracks or [cfg.track.name], vehicles or [cfg.vehicle.name], perturbs or [None],
+                                       seeds or [None])]
 
 
 @dataclass
@@ -152,6 +154,8 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
         r_rate=cfg.r_rate, steer_limit_rad=cfg.steer_limit_rad, steer_rate_limit_rad_s=cfg.steer_rate_limit_rad_s,
         solver=cfg.solver, solver_options=options, warm_start=cfg.warm_start, integrator=cfg.integrator,
         substeps=cfg.substeps, speed_blend_tau_s=cfg.speed_blend_tau_s, reference_sampling=cfg.reference_sampling,
+        disturbance_model=cfg.disturbance_model, disturbance_tau_s=cfg.disturbance_tau_s,
+        disturbance_limit_rad=cfg.disturbance_limit_rad, disturbance_max_lat_accel_m_s2=cfg.disturbance_max_lat_accel_m_s2,
     )
 
 
@@ -214,6 +218,27 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     online optimisers start fresh, so a run from a loaded checkpoint equals one that pre-trained.
     A checkpoint of another architecture is a ValueError naming the differing fields.
     """
+    learner, v, infos = make_glc_learners(cfg, plant, nominal_params, dt_s, seeds=[int(cfg.seed)],
+                                          vehicle_name=vehicle_name, plant_name=plant_name)
+    return learner, v, infos[0]
+
+
+def _with_seed(cfg, seed: int):
+    if isinstance(cfg, dict):
+        return {**cfg, "seed": int(seed)}
+    from omegaconf import OmegaConf
+
+    return OmegaConf.merge(cfg, {"seed": int(seed)})
+
+
+def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: float, *, seeds: list[int],
+                      vehicle_name: str = "vehicle", plant_name: str | None = None):
+    """``make_glc_learner`` for several ``controller.seed`` values at once: one learner of
+    ``len(seeds)`` learners, learner i that of ``seeds[i]`` (repeats allowed). Each seed has its own
+    checkpoint (the file ``controller.seed = seed`` uses); the seeds without one are pre-trained
+    together in one batched learner (``pretrain_learner(..., seeds=...)``: learner e as the single
+    pre-training of its seed, to rounding) and written one file each. Returns ``(learner, settings,
+    infos)``, ``infos[i]`` for ``seeds[i]``."""
     import os
 
     from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, resolve_variant
@@ -225,60 +250,94 @@ def make_glc_learner(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: fl
     if v["error"] not in GLC_ERRORS:
         raise ValueError(f"glc: unknown error {v['error']!r}; valid: {', '.join(GLC_ERRORS)}")
     plant_name = plant_name or plant.name
-    torch.manual_seed(int(cfg.seed))
     net = dict(hidden_dim=cfg.hidden_dim, heads=cfg.heads, num_layers=cfg.num_layers, out_dim=cfg.out_dim)
-    gvm = GraphVehicleModel(**net, bias=bool(v["gvm_bias"]), frame=str(v["gvm_frame"]))
-    glc = GraphLateralController(**net)
     kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
               horizon_steps=int(v["horizon_steps"]))
     compile_step = compiler_available() if cfg.compile is None else bool(cfg.compile)
-    learner = OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc,
-                               compile=compile_step, **kw)
-    ckpt = glc_checkpoint_path(cfg, nominal_params, plant_name, dt_s, vehicle_name)
-    if ckpt is not None and ckpt.is_file():
-        try:
-            state = torch.load(ckpt, weights_only=False)
-        except Exception as e:  # a truncated or foreign file: say which
-            raise ValueError(f"glc: cannot read checkpoint {ckpt}: {e}") from None
-        try:
-            learner.load_state_dict(state, load_optimizers=False)
-        except ValueError as e:
-            raise ValueError(f"glc: checkpoint {ckpt}: {e}") from None
-        source = "loaded"
-        pretrain_stats = state.get("pretrain")
-    else:
+
+    def fresh(seed: int) -> OnlineGLCLearner:  # the initial networks of controller.seed = seed
+        torch.manual_seed(int(seed))
+        gvm = GraphVehicleModel(**net, bias=bool(v["gvm_bias"]), frame=str(v["gvm_frame"]))
+        glc = GraphLateralController(**net)
+        return OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc,
+                                compile=compile_step, **kw)
+
+    unique = list(dict.fromkeys(int(x) for x in seeds))
+    learners: dict[int, OnlineGLCLearner] = {}
+    infos: dict[int, dict] = {}
+    missing = []
+    for sd in unique:
+        learner = fresh(sd)
+        ckpt = glc_checkpoint_path(_with_seed(cfg, sd), nominal_params, plant_name, dt_s, vehicle_name)
+        if ckpt is not None and ckpt.is_file():
+            try:
+                state = torch.load(ckpt, weights_only=False)
+            except Exception as e:  # a truncated or foreign file: say which
+                raise ValueError(f"glc: cannot read checkpoint {ckpt}: {e}") from None
+            try:
+                learner.load_state_dict(state, load_optimizers=False)
+            except ValueError as e:
+                raise ValueError(f"glc: checkpoint {ckpt}: {e}") from None
+            learners[sd] = learner
+            infos[sd] = {"checkpoint": str(ckpt), "source": "loaded", "pretrain": state.get("pretrain")}
+        else:
+            missing.append((sd, learner, ckpt))
+    if missing:
         from envs.pretraining import pretrain_learner
         from glc_torchrl.results import check_writable_dir
 
-        if ckpt is not None:  # before minutes of pre-training, not after
-            check_writable_dir(ckpt.parent, "checkpoint folder",
-                               "; give controller.checkpoint=none (no file), another path, or set GLC_CACHE_DIR")
-        pretrain_stats = pretrain_learner(learner, cfg, plant, nominal_params[:1].clone(), dt_s)
-        source = "pretrained"
-        if ckpt is not None:
-            ckpt.parent.mkdir(parents=True, exist_ok=True)
-            tmp = ckpt.with_name(f".{ckpt.name}.{os.getpid()}.tmp")  # parallel jobs: atomic replace
-            torch.save({**learner.state_dict(), "pretrain": pretrain_stats}, tmp)
-            os.replace(tmp, ckpt)
+        for _, _, ckpt in missing:
+            if ckpt is not None:  # before minutes of pre-training, not after
+                check_writable_dir(ckpt.parent, "checkpoint folder",
+                                   "; give controller.checkpoint=none (no file), another path, or set GLC_CACHE_DIR")
+        nominal = nominal_params[:1].clone()
+        if len(missing) == 1:  # one seed: the single learner's pre-training
+            sd, batch, _ = missing[0]
+            stats = [pretrain_learner(batch, _with_seed(cfg, sd), plant, nominal, dt_s)]
+        else:
+            batch = OnlineGLCLearner.concat([m[1] for m in missing])
+            stats = pretrain_learner(batch, cfg, plant, nominal, dt_s, seeds=[m[0] for m in missing])
+        for e, (sd, _, ckpt) in enumerate(missing):
+            one = batch if len(missing) == 1 else batch.rows([e])
+            learners[sd] = one
+            infos[sd] = {"checkpoint": None if ckpt is None else str(ckpt), "source": "pretrained", "pretrain": stats[e]}
+            if ckpt is not None:
+                ckpt.parent.mkdir(parents=True, exist_ok=True)
+                tmp = ckpt.with_name(f".{ckpt.name}.{os.getpid()}.tmp")  # parallel jobs: atomic replace
+                torch.save({**one.state_dict(), "pretrain": stats[e]}, tmp)
+                os.replace(tmp, ckpt)
+    order = [int(x) for x in seeds]
+    learner = learners[order[0]] if len(order) == 1 else OnlineGLCLearner.concat([learners[sd] for sd in order])
     # Online learning starts with fresh optimisers at the online rates (same for both sources).
     learner.reset_optimizer("gvm", float(cfg.lr_gvm))
     learner.reset_optimizer("glc", float(cfg.lr_glc))
-    info = {"checkpoint": None if ckpt is None else str(ckpt), "source": source, "pretrain": pretrain_stats}
-    return learner, {"variant": cfg.variant, **v}, info
+    return learner, {"variant": cfg.variant, **v}, [infos[sd] for sd in order]
 
 
 def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None = None,
-                      vehicle_name: str = "vehicle", **_) -> TensorDictModuleBase:
+                      vehicle_name: str = "vehicle", row_seeds: list[int | None] | None = None,
+                      **_) -> TensorDictModuleBase:
     """GVM + GLC + online learner (``make_glc_learner``) as the lateral policy of the Collector; with
-    B envs, B independent learners, each from these weights, each on its own row."""
+    B envs, B independent learners, each on its own row: each from these weights, or, with
+    ``row_seeds`` (``run.rows.seed``), row i from the networks of ``controller.seed = row_seeds[i]``."""
     from glc_torchrl.controllers.glc import make_glc_policy
     from glc_torchrl.controllers.online import OnlineLearningPolicy
 
     nominal = nominal_params if nominal_params is not None else env.default_params[:1]
-    learner, v, info = make_glc_learner(cfg, env.plant, nominal, env.dt_s, vehicle_name=vehicle_name)
-    if env.batch_size[0] > 1:
-        learner = learner.replicated(int(env.batch_size[0]))
+    B = int(env.batch_size[0])
+    if row_seeds is not None and any(sd is not None for sd in row_seeds):
+        seeds = [int(cfg.seed) if sd is None else int(sd) for sd in row_seeds]
+        if len(seeds) != B:
+            raise ValueError(f"glc: {len(seeds)} row seeds for {B} env rows")
+        learner, v, infos = make_glc_learners(cfg, env.plant, nominal, env.dt_s, seeds=seeds, vehicle_name=vehicle_name)
+        info = {"seeds": seeds, "checkpoints": [i["checkpoint"] for i in infos],
+                "sources": [i["source"] for i in infos], "source": "+".join(sorted({i["source"] for i in infos})),
+                "pretrain": {str(sd): i["pretrain"] for sd, i in zip(seeds, infos)}}
+    else:
+        learner, v, info = make_glc_learner(cfg, env.plant, nominal, env.dt_s, vehicle_name=vehicle_name)
+        if B > 1:
+            learner = learner.replicated(B)
     return OnlineLearningPolicy(make_glc_policy(learner), learner, online=bool(cfg.online), settings={**v, **info})
 
 
@@ -286,19 +345,21 @@ def _make_glc_lateral(cfg, env: TrackEnv, nominal_params: TensorDictBase | None 
 LATERAL_CONTROLLERS: dict[str, Callable[[Any, TrackEnv], TensorDictModuleBase]] = {
     "stanley": lambda cfg, env, **_: make_stanley(cfg.gain_k, cfg.softening_m_s),
     "mpc": _make_mpc_lateral,
+    "mpc_offset_free": _make_mpc_lateral,  # the same MPC with disturbance_model=steer_offset
     "glc": _make_glc_lateral,
 }
 
 
 def make_policy(cfg_controller, env: TrackEnv, *, nominal_params: TensorDictBase | None = None,
-                vehicle_name: str = "vehicle") -> TensorDictModuleBase:
+                vehicle_name: str = "vehicle", row_seeds: list[int | None] | None = None) -> TensorDictModuleBase:
     """Lateral controller + PID. ``nominal_params``: the unperturbed parameters, for controllers
-    that pre-train before deployment (GLC); ``vehicle_name`` names their checkpoints."""
+    that pre-train before deployment (GLC); ``vehicle_name`` names their checkpoints; ``row_seeds``:
+    the controller seed of each row (``run.rows.seed``; learning controllers only)."""
     name = cfg_controller.name
     if name not in LATERAL_CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; valid controllers: {', '.join(sorted(LATERAL_CONTROLLERS))}")
     lateral = LATERAL_CONTROLLERS[name](cfg_controller, env, nominal_params=nominal_params,
-                                        vehicle_name=vehicle_name)
+                                        vehicle_name=vehicle_name, row_seeds=row_seeds)
     sp = cfg_controller.speed
     longitudinal = make_pid(sp.kp, sp.ki, sp.kd, env.dt_s, sp.integral_limit, sp.brake_gain)
     return compose(lateral, longitudinal)

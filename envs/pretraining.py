@@ -40,8 +40,8 @@ from glc_torchrl.controllers.online import DitheredStanley
 from glc_torchrl.reference import build_reference
 from glc_torchrl.tracks import generate_procedural_track
 
-__all__ = ["record_excitation", "record_dither", "fit_gvm", "finetune_gvm", "pretrain_glc_closed_loop",
-           "pretrain_learner"]
+__all__ = ["record_excitation", "record_dither", "stack_streams", "fit_gvm", "finetune_gvm",
+           "pretrain_glc_closed_loop", "pretrain_learner"]
 
 
 def _env(track_seed: int, plant: Plant, params: TensorDictBase, dt_s: float, seed: int, max_steps: int) -> TrackEnv:
@@ -66,100 +66,164 @@ def record_dither(plant: Plant, params: TensorDictBase, dt_s: float, steps: int,
     return env.rollout(int(steps), compose(DitheredStanley(), make_pid(dt_s=dt_s)), break_when_any_done=True)[0]
 
 
-def fit_gvm(learner: OnlineGLCLearner, stream: TensorDictBase, steps: int, batch_size: int, seed: int = 0) -> float:
+def stack_streams(streams: list[TensorDictBase]) -> TensorDictBase:
+    """One learner's stream ``[T]`` as it is; E learners' streams ``[E, T_max]``, each padded with
+    its last transition and ``("collector", "mask")`` False there (the losses skip masked rows, so
+    learner e sees exactly its own stream)."""
+    if len(streams) == 1:
+        return streams[0]
+    T = max(int(x.shape[0]) for x in streams)
+    out = []
+    for x in streams:
+        n = int(x.shape[0])
+        pad = x[torch.full((T - n,), n - 1, dtype=torch.long)] if T > n else x[:0]
+        y = torch.cat([x, pad]) if T > n else x.clone()
+        y.set(("collector", "mask"), torch.arange(T) < n)
+        out.append(y)
+    return torch.stack(out)
+
+
+def stream_lengths(stream: TensorDictBase, E: int) -> list[int]:
+    """The valid transitions of each learner's stream (``stack_streams``)."""
+    if E == 1:
+        return [int(stream.shape[0])]
+    return [int(m.sum()) for m in stream.get(("collector", "mask"))]
+
+
+def fit_gvm(learner: OnlineGLCLearner, stream: TensorDictBase, steps: int, batch_size: int,
+            seed: int | list[int] = 0) -> list[float]:
     """``steps`` Adam steps of e_m (the learner's GVM optimiser) on minibatches of ``batch_size``
-    transitions drawn (seeded) from ``stream`` (full batch when it is smaller). Returns the final
-    full-stream loss."""
-    n = int(stream.shape[0])
-    g = torch.Generator().manual_seed(int(seed))
+    transitions, learner e's drawn from its own stream with a generator seeded ``seed[e]`` (the
+    draws of a single learner of that seed); the full stream when one is smaller. Returns each
+    learner's final full-stream loss."""
+    E = learner.E
+    seeds = [int(seed)] * E if isinstance(seed, int) else [int(x) for x in seed]
+    lengths = stream_lengths(stream, E)
+    gens = [torch.Generator().manual_seed(x) for x in seeds]
+    full = batch_size >= min(lengths)
     for _ in range(int(steps)):
-        batch = stream if batch_size >= n else stream[torch.randint(n, (int(batch_size),), generator=g)]
+        if full:
+            batch = stream
+        elif E == 1:
+            batch = stream[torch.randint(lengths[0], (int(batch_size),), generator=gens[0])]
+        else:
+            batch = torch.stack([stream[e][torch.randint(n, (int(batch_size),), generator=g)]
+                                 for e, (n, g) in enumerate(zip(lengths, gens))])
         learner.train_step("gvm", batch)
-    return float(learner.evaluate("gvm", stream)["loss_gvm"][0]) if n else None
+    return [float(x) for x in learner.evaluate("gvm", stream)["loss_gvm"]] if min(lengths) else [None] * E
 
 
 def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
-                 dither: TensorDictBase) -> dict[str, float]:
+                 dithers: list[TensorDictBase], seeds: list[int] | None = None) -> list[dict[str, float]]:
     """Stage 1b (module doc): ``pretrain_finetune_gvm_steps`` minibatch Adam steps, a fresh Adam at
-    ``pretrain_finetune_lr_gvm``, on ``dither`` plus ``pretrain_finetune_dither_steps`` transitions
-    of a dithered Stanley on procedural circuit ``pretrain_track_seed + 1``. Returns the GVM's and
-    the prior's one-step RMSE on those laps after it (``finetune_*``)."""
+    ``pretrain_finetune_lr_gvm``, on learner e's dither lap plus ``pretrain_finetune_dither_steps``
+    transitions of a dithered Stanley (seed ``seeds[e] + 1``) on procedural circuit
+    ``pretrain_track_seed + 1``. Returns per learner the GVM's and the prior's one-step RMSE on those
+    laps after it (``finetune_*``)."""
     steps = int(cfg.pretrain_finetune_gvm_steps)
+    seeds = [int(cfg.seed)] if seeds is None else [int(x) for x in seeds]
     if steps <= 0:
-        return {"finetune_transitions": 0}
-    seed, track_seed = int(cfg.seed), int(cfg.pretrain_track_seed)
-    laps = [dither]
-    if int(cfg.pretrain_finetune_dither_steps) > 0:
-        laps.append(record_dither(plant, params, dt_s, int(cfg.pretrain_finetune_dither_steps),
-                                  track_seed=track_seed + 1, seed=seed + 1))
-    laps_td = torch.cat(laps) if len(laps) > 1 else laps[0]
+        return [{"finetune_transitions": 0} for _ in seeds]
+    track_seed = int(cfg.pretrain_track_seed)
+    laps = []
+    for sd, dither in zip(seeds, dithers):
+        parts = [dither]
+        if int(cfg.pretrain_finetune_dither_steps) > 0:
+            parts.append(record_dither(plant, params, dt_s, int(cfg.pretrain_finetune_dither_steps),
+                                       track_seed=track_seed + 1, seed=sd + 1))
+        laps.append(torch.cat(parts) if len(parts) > 1 else parts[0])
+    laps_td = stack_streams(laps)
     learner.reset_optimizer("gvm", float(cfg.pretrain_finetune_lr_gvm))
-    loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seed)
+    loss = fit_gvm(learner, laps_td, steps, int(cfg.pretrain_gvm_batch), seed=seeds)
     m = learner.evaluate("gvm", laps_td)
-    return {"finetune_transitions": int(laps_td.shape[0]), "finetune_loss_gvm": loss,
-            "finetune_gvm_position_rmse_m": float(m["position_rmse_m"][0]),
-            "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"][0])}
+    return [{"finetune_transitions": int(x.shape[0]), "finetune_loss_gvm": loss[e],
+             "finetune_gvm_position_rmse_m": float(m["position_rmse_m"][e]),
+             "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"][e])} for e, x in enumerate(laps)]
 
 
 def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
-                             track_seed: int, lr_glc: float, seed: int = 0) -> dict[str, float]:
-    """The GLC drives the GVM (``GVMPlant``, learner 0's GVM as it is now) on procedural circuit
-    ``track_seed`` for ``steps`` steps and learns online after every step, a fresh Adam at
-    ``lr_glc`` (GVM frozen). Returns the resets (cars that left the circuit), the laps completed
-    and the max / RMS lateral error (m) of the drive."""
+                             track_seed: int, lr_glc: float, seed: int = 0) -> list[dict[str, float]]:
+    """Each learner's GLC drives its own GVM (``GVMPlant``, the GVMs as they are now; E learners:
+    E rows) on procedural circuit ``track_seed`` for ``steps`` steps and learns online after every
+    step, a fresh Adam at ``lr_glc`` (GVM frozen). Returns per learner the resets (cars that left
+    the circuit), the laps completed and the max / RMS lateral error (m) of its drive."""
+    E = learner.E
     if steps <= 0:
-        return {"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}
-    env = _env(track_seed, GVMPlant(learner.gvm), params, dt_s, seed, max_steps=int(steps) + 1)
+        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
+    gvms = learner.gvm if E == 1 else [learner.network("gvm", e) for e in range(E)]
+    rows = params if E == 1 else params[:1].expand(E).clone()
+    env = _env(track_seed, GVMPlant(gvms), rows, dt_s, seed, max_steps=int(steps) + 1)
     policy = compose(make_glc_policy(learner), make_pid(dt_s=dt_s))
     train_gvm = learner.train_gvm
     learner.train_gvm = False
     learner.reset_optimizer("glc", float(lr_glc))
-    resets = laps = 0
-    d_all: list[float] = []
+    resets, laps = np.zeros(E, dtype=int), np.zeros(E, dtype=int)
+    d_all: list[np.ndarray] = []
     try:
         td = env.reset()
         for _ in range(int(steps)):
             td = policy(td)
             td, nxt = env.step_and_maybe_reset(td)
             learner.update(td)
-            d_all.append(float(td["next", "lateral_error_m"].abs().max()))
-            if bool(td["next", "done"].any()):
-                done_lap = bool(td["next", "lap_completed"].any())
-                laps += int(done_lap)
-                resets += int(not done_lap)
+            d_all.append(td["next", "lateral_error_m"].abs().reshape(E).numpy())
+            done = td["next", "done"].reshape(E).numpy()
+            if done.any():
+                lap = td["next", "lap_completed"].reshape(E).numpy()
+                laps += done & lap
+                resets += done & ~lap
             td = nxt
     finally:
         learner.train_gvm = train_gvm
-    d = np.asarray(d_all)
-    return {"steps": int(steps), "resets": resets, "laps": laps, "max_lateral_error_m": float(d.max()),
-            "rmse_m": float(np.sqrt(np.mean(d * d)))}
+    d = np.stack(d_all)  # [steps, E]
+    return [{"steps": int(steps), "resets": int(resets[e]), "laps": int(laps[e]),
+             "max_lateral_error_m": float(d[:, e].max()), "rmse_m": float(np.sqrt(np.mean(d[:, e] ** 2)))}
+            for e in range(E)]
 
 
-def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float
-                     ) -> dict[str, float]:
+def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
+                     seeds: list[int] | None = None) -> dict[str, float] | list[dict[str, float]]:
     """The three stages of the module doc with the settings of ``controller=glc`` (``cfg``);
-    ``params`` [1] nominal. Returns their figures (GVM one-step RMSE vs the prior on the stream)."""
+    ``params`` [1] nominal. Returns their figures (GVM one-step RMSE vs the prior on the stream).
+
+    ``seeds``: E learners pre-trained in one process, learner e as a single learner of
+    ``controller.seed = seeds[e]`` would be (its data, its minibatch draws; its initial weights are
+    the caller's), batched; returns one dict per learner. Without it, one learner of ``cfg.seed``."""
     t0 = time.perf_counter()
-    seed, track_seed = int(cfg.seed), int(cfg.pretrain_track_seed)
-    parts = []
-    if int(cfg.pretrain_steps) > 0:
-        parts.append(record_excitation(plant, params, dt_s, int(cfg.pretrain_steps), track_seed=track_seed,
-                                       seed=seed))
-    dither = record_dither(plant, params, dt_s, int(cfg.pretrain_dither_steps), track_seed=track_seed, seed=seed)
-    parts.append(dither)
-    stream = torch.cat(parts) if len(parts) > 1 else parts[0]
+    single = seeds is None
+    seeds = [int(cfg.seed)] if single else [int(x) for x in seeds]
+    if len(seeds) != learner.E:
+        raise ValueError(f"pretrain: {len(seeds)} seeds for {learner.E} learners")
+    track_seed = int(cfg.pretrain_track_seed)
+    streams, dithers = [], []
+    for sd in seeds:
+        parts = []
+        if int(cfg.pretrain_steps) > 0:
+            parts.append(record_excitation(plant, params, dt_s, int(cfg.pretrain_steps), track_seed=track_seed,
+                                           seed=sd))
+        dither = record_dither(plant, params, dt_s, int(cfg.pretrain_dither_steps), track_seed=track_seed, seed=sd)
+        parts.append(dither)
+        dithers.append(dither)
+        streams.append(torch.cat(parts) if len(parts) > 1 else parts[0])
+    stream = stack_streams(streams)
     learner.reset_optimizer("gvm", float(cfg.pretrain_lr_gvm))
-    loss_gvm = fit_gvm(learner, stream, int(cfg.pretrain_gvm_steps), int(cfg.pretrain_gvm_batch), seed=seed)
+    loss_gvm = fit_gvm(learner, stream, int(cfg.pretrain_gvm_steps), int(cfg.pretrain_gvm_batch), seed=seeds)
     m = learner.evaluate("gvm", stream)
-    out = {"transitions": int(stream.shape[0]), "loss_gvm": loss_gvm,
-           "gvm_position_rmse_m": float(m["position_rmse_m"][0]),
-           "prior_position_rmse_m": float(m["prior_position_rmse_m"][0])}
-    out.update(finetune_gvm(learner, cfg, plant, params, dt_s, dither))
+    outs = [{"transitions": int(x.shape[0]), "loss_gvm": loss_gvm[e],
+             "gvm_position_rmse_m": float(m["position_rmse_m"][e]),
+             "prior_position_rmse_m": float(m["prior_position_rmse_m"][e])} for e, x in enumerate(streams)]
+    for out, ft in zip(outs, finetune_gvm(learner, cfg, plant, params, dt_s, dithers, seeds)):
+        out.update(ft)
     learner.reset_optimizer("glc", float(cfg.pretrain_lr_glc))
+    dither_td = stack_streams(dithers)
     for _ in range(int(cfg.pretrain_glc_steps)):  # stage 2: warm start on the recorded states
-        learner.train_step("glc", dither)
+        learner.train_step("glc", dither_td)
     cl = pretrain_glc_closed_loop(learner, params, dt_s, int(cfg.pretrain_closed_loop_steps),
-                                  track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc), seed=seed)
-    out.update({f"closed_loop_{k}": v for k, v in cl.items()})
-    out["wall_s"] = time.perf_counter() - t0
-    return out
+                                  track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc),
+                                  seed=seeds[0])
+    wall_s = time.perf_counter() - t0
+    for e, out in enumerate(outs):
+        out.update({f"closed_loop_{k}": v for k, v in cl[e].items()})
+        out["wall_s"] = wall_s
+        if not single:
+            out.update(seed=seeds[e], batched_seeds=list(seeds))
+    return outs[0] if single else outs

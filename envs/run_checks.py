@@ -49,6 +49,12 @@ def _combination_errors(cfg: Any) -> list[str]:
     if controller is not None and str(controller.get("name")) == "glc" and len(set(rows.get("vehicle") or [])) > 1:
         errors.append(f"run.rows.vehicle = {list(rows.vehicle)}: controller=glc takes rows of one vehicle (its "
                       "pre-trained checkpoint is the vehicle's); one job per vehicle")
+    seeds = list(rows.get("seed") or [])
+    if seeds and controller is not None and str(controller.get("name")) != "glc":
+        errors.append(f"run.rows.seed = {seeds}: only controller=glc has seeds (its networks and pre-training); "
+                      f"controller={controller.get('name')} is deterministic: drop run.rows.seed")
+    elif len(set(seeds)) != len(seeds) or any(int(x) < 0 for x in seeds):
+        errors.append(f"run.rows.seed = {seeds}: seeds must be distinct and >= 0")
     try:
         perturbations = [q for n in names for q in resolve_name(str(n))] if names else from_config(cfg.get("perturb"))
     except PerturbationError as e:
@@ -60,7 +66,7 @@ def _combination_errors(cfg: Any) -> list[str]:
         except PerturbationError as e:
             errors.append(str(e))
     controller, env = cfg.get("controller"), cfg.get("env")
-    if controller is not None and env is not None and str(controller.get("name")) == "mpc":
+    if controller is not None and env is not None and str(controller.get("name")) in ("mpc", "mpc_offset_free"):
         if int(controller.horizon) > int(env.horizon):
             errors.append(f"controller.horizon = {controller.horizon} is longer than env.horizon = {env.horizon}, "
                           "the reference waypoints the env provides: lower it or raise env.horizon")

@@ -24,6 +24,7 @@ class TrackConfig:
     source: str = "auto"  # auto | tumftm | geojson (for named tracks)
     ds_m: float = in_range(1.0, "(0, 20]", "m")  # resampling step of the smoothed centre line
     default_width_m: float = in_range(12.0, "(0, 100]", "m")  # total width where the file has none (GeoJSON)
+    seed: Optional[int] = in_range(None, "[0, 4294967294]")  # track=procedural: the circuit's seed (its name is procedural_<seed>)
 
 
 @dataclass
@@ -82,6 +83,10 @@ class MPCConfig(ControllerConfig):
     substeps: int = in_range(1, "[1, 100]")
     speed_blend_tau_s: float = in_range(1.0, "(0, 1000]", "s")  # v_k = v_ref,k + (v_meas - v_ref,0) exp(-k t_s / tau)
     reference_sampling: str = "arc_length"  # arc_length | time
+    disturbance_model: str = "none"  # none (the paper's MPC) | steer_offset (offset-free: an estimated steering offset)
+    disturbance_tau_s: float = in_range(1.0, "(0, 1000]", "s")  # time constant of the offset estimate (0.5 s lost D2 laps; docs/design_record.md)
+    disturbance_limit_rad: float = in_range(0.2, "[0, 1]", "rad")  # |estimated offset| at most this
+    disturbance_max_lat_accel_m_s2: float = in_range(2.0, "(0, 1000]", "m/s^2")  # the estimate learns only below this
 
 
 @dataclass
@@ -99,11 +104,14 @@ class EnvConfig:
 class RowsConfig:
     """Batched mode: the product of these lists runs as the rows of one env in one process, each row
     a cell with its own results in ``rows/<i>_<track>_<perturb>_<vehicle>/`` (online learners keep
-    one learner per row). An empty list takes the run's own option (``track=``, ``vehicle=``, ``perturb=``)."""
+    one learner per row). An empty list takes the run's own option (``track=``, ``vehicle=``, ``perturb=``,
+    ``controller.seed``)."""
 
     track: List[str] = field(default_factory=list)  # track names (glc_torchrl.tracks.TRACK_NAMES)
     vehicle: List[str] = field(default_factory=list)  # vehicle names; controller=glc takes one
     perturb: List[str] = field(default_factory=list)  # presets, kinds, or text specs: friction(scale=0.6)+D1
+    seed: List[int] = field(default_factory=list)  # controller.seed per row (learning controllers: the GLC's networks
+    #   and pre-training); rows/<i>_<track>_<perturb>_<vehicle>_s<seed>/; seeds without a checkpoint pre-train in one batch
 
 
 @dataclass
@@ -193,7 +201,8 @@ class GLCConfig(ControllerConfig):
 
 
 #: controller name -> schema; later issues add theirs here.
-CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig, "mpc": MPCConfig, "glc": GLCConfig}
+CONTROLLER_SCHEMAS: dict[str, type] = {"stanley": StanleyConfig, "mpc": MPCConfig, "mpc_offset_free": MPCConfig,
+                                       "glc": GLCConfig}
 
 
 def register_configs() -> None:

@@ -27,6 +27,7 @@ import datetime as _dt
 import json
 import math
 import os
+import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -38,6 +39,8 @@ PAPER_CSV = Path(__file__).resolve().parent / "data" / "paper_results.csv"
 
 TRACKS = ("montreal", "sao_paulo", "barcelona", "kyalami", "yas_marina", "melbourne")
 CONTROLLERS = ("glc", "mpc", "stanley")
+#: controllers beyond the paper's, reported in tables of their own (EXTENSION_SPECS)
+EXTRA_CONTROLLERS = ("mpc_offset_free",)
 PERTURBATIONS = ("none", "D1", "D2")
 VEHICLES = ("tesla_model3", "toyota_prius", "ford_mustang")
 BASE_VEHICLE = "tesla_model3"  # the car of Tables II-V (the paper's baseline comparison)
@@ -46,13 +49,13 @@ SEGMENTS = ("straight", "turn", "overall")
 LABELS = {
     "montreal": "Montreal", "sao_paulo": "Sao Paulo", "barcelona": "Barcelona", "kyalami": "Kyalami",
     "yas_marina": "Yas Marina", "melbourne": "Melbourne",
-    "glc": "GLC", "mpc": "MPC", "stanley": "Stanley",
+    "glc": "GLC", "mpc": "MPC", "stanley": "Stanley", "mpc_offset_free": "MPC offset-free",
     "tesla_model3": "Tesla Model 3", "toyota_prius": "Toyota Prius", "ford_mustang": "Ford Mustang",
     "straight": "Straight", "turn": "Turn", "overall": "Overall", "none": "none",
     "mle_m": "MLE (m)", "rmse_m": "RMSE (m)", "max_steer_rate_rad_s": "max steer rate (rad/s)",
     "gvm_position_rmse_m": "GVM position RMSE (m)",
 }
-COLORS = {"glc": "tab:green", "mpc": "tab:blue", "stanley": "tab:orange"}
+COLORS = {"glc": "tab:green", "mpc": "tab:blue", "stanley": "tab:orange", "mpc_offset_free": "tab:purple"}
 STRAIGHT_CURVATURE_1_M = 0.03  # the paper's straight / turn boundary (glc_torchrl.reference)
 
 
@@ -88,6 +91,7 @@ def record_from_results(results: Mapping[str, Any], *, job_dir: str | os.PathLik
         "track": _track_label(results.get("track"), cfg.get("track")),
         "controller": results.get("controller"), "perturb": results.get("perturb"),
         "vehicle": results.get("vehicle"), "plant": results.get("plant"),
+        "seed": controller_seed(results.get("controller"), cfg, results.get("controller_seed")),
         "status": status, "results": dict(results),
         "job_dir": str(job_dir) if job_dir is not None else None,
         "trace_csv": str(trace_csv) if trace_csv is not None else None,
@@ -120,30 +124,53 @@ def failed_record(config: Mapping[str, Any], *, job_dir: str | os.PathLike | Non
         "track": _track_label(_get(config, "track", "name"), config.get("track")),
         "controller": _get(config, "controller", "name"), "perturb": (fail or {}).get("perturb") or _perturb_label(config.get("perturb")),
         "vehicle": _get(config, "vehicle", "name"), "plant": _get(config, "plant", "name"),
+        "seed": controller_seed(_get(config, "controller", "name"), config, None),
         "status": "failed", "results": None, "config": dict(config),
         "job_dir": str(job_dir) if job_dir is not None else None, "trace_csv": None,
         "overrides": list(overrides or []), "mtime": float(mtime), "used": True,
     }
 
 
+#: controllers whose runs depend on ``controller.seed`` (their networks and pre-training); the
+#: others are deterministic, one run per cell
+SEEDED_CONTROLLERS = ("glc",)
+
+
+def controller_seed(controller: str | None, config: Mapping | None, row_seed: int | None) -> int | None:
+    """The controller seed of a run (a row's ``controller_seed``, else ``controller.seed``); None
+    for a deterministic controller."""
+    if controller not in SEEDED_CONTROLLERS:
+        return None
+    if row_seed is not None:
+        return int(row_seed)
+    seed = _get(config, "controller", "seed")
+    return int(seed) if seed is not None else 0
+
+
 def cell_key(rec: Mapping) -> tuple:
     return (rec["plant"], rec["track"], rec["perturb"], rec["vehicle"], rec["controller"])
 
 
+def run_key(rec: Mapping) -> tuple:
+    """A cell's run of one controller seed: the unit that reruns supersede."""
+    return (*cell_key(rec), rec.get("seed"))
+
+
 def dedupe(records: Iterable[dict]) -> list[dict]:
-    """Several runs of one cell (plant, track, perturb, vehicle, controller): the newest with
-    results.json is used (a failed job only when there is nothing else); the others stay in the
-    list with ``used = False`` (the run index shows them as superseded)."""
+    """Several runs of one cell (plant, track, perturb, vehicle, controller) and controller seed:
+    the newest with results.json is used (a failed job only when there is nothing else); the
+    others stay in the list with ``used = False`` (the run index shows them as superseded). Runs of
+    other seeds are all used: the cell is their median (``build_tables``)."""
     records = [dict(r) for r in records]
     best: dict[tuple, dict] = {}
     for r in records:
-        k = cell_key(r)
+        k = run_key(r)
         cur = best.get(k)
         rank = (r["results"] is not None, r["mtime"])
         if cur is None or rank > (cur["results"] is not None, cur["mtime"]):
             best[k] = r
     for r in records:
-        r["used"] = best[cell_key(r)] is r
+        r["used"] = best[run_key(r)] is r
     return records
 
 
@@ -209,7 +236,16 @@ class Cell:
     incomplete: float | None = None  # the value of a run that did not complete the lap
     ours_mark: bool = False
     paper_mark: bool = False
-    record: dict | None = None
+    record: dict | None = None  # the run shown (over seeds: the median seed's)
+    seeds: int = 1  # runs of the cell (controller seeds); ours is their median
+    ours_min: float | None = None  # over the seeds that completed the lap
+    ours_max: float | None = None
+    worst_seed: int | None = None  # the highest value, a lap lost counting as the highest
+    seeds_lost: int = 0  # seeds that did not complete the lap
+    runs: list = field(default_factory=list)  # every run behind the cell (one per seed)
+
+    def records(self) -> list:
+        return self.runs or ([self.record] if self.record is not None else [])
 
 
 @dataclass
@@ -286,6 +322,26 @@ TABLE_SPECS: tuple[tuple, ...] = (
 )
 
 
+def _spec_offset_free() -> list[tuple[str, list[Column]]]:
+    """Ours, not the paper's: the offset-free MPC beside the paper's MPC and the GLC (issue 14)."""
+    ctrls = ("glc", "mpc", "mpc_offset_free")
+    blocks = []
+    for metric in ("mle_m", "rmse_m", "max_steer_rate_rad_s"):
+        cols = [Column(f"{p} {label(c)}", metric, "overall", p, BASE_VEHICLE, c, f"{metric}/{p}")
+                for p in PERTURBATIONS for c in ctrls]
+        blocks.append((label(metric), cols))
+    return blocks
+
+
+#: tables beyond the paper's (same fields as TABLE_SPECS, no paper column); each appears where the
+#: controller of EXTENSION_REQUIRES ran on the plant
+EXTENSION_SPECS: tuple[tuple, ...] = (
+    ("offset_free", "VII", "Offset-free MPC beside the paper's MPC and the GLC (ours, Tesla Model 3, overall)", "",
+     _spec_offset_free, "best", "one group per perturbation and metric; not in the paper", 4),
+)
+EXTENSION_REQUIRES = {"offset_free": "mpc_offset_free"}
+
+
 def _rows_for(records: Sequence[Mapping]) -> list[str]:
     """The paper's six tracks, then any other track of the records (sorted)."""
     extra = sorted({r["track"] for r in records} - set(TRACKS))
@@ -300,29 +356,29 @@ def build_tables(records: Sequence[Mapping], paper_rows: Iterable[Mapping]) -> l
     """
     paper = paper_index(paper_rows)
     used = [r for r in records if r.get("used", True)]
-    by_key = {cell_key(r): r for r in used}
+    by_key: dict[tuple, list[dict]] = {}
+    for r in sorted(used, key=lambda r: (r.get("seed") is None, r.get("seed") or 0)):
+        by_key.setdefault(cell_key(r), []).append(r)
     plants = sorted({r["plant"] for r in used if r.get("plant")}, key=lambda p: (p != "dynamic", p))
     tracks = _rows_for(used)
     tables = []
     for plant in plants:
-        for key, number, title, ptable, spec, mark, note, decimals in TABLE_SPECS:
+        ran = {r.get("controller") for r in used if r.get("plant") == plant}
+        for key, number, title, ptable, spec, mark, note, decimals in TABLE_SPECS + EXTENSION_SPECS:
+            if key in EXTENSION_REQUIRES and EXTENSION_REQUIRES[key] not in ran:
+                continue
             blocks = []
             any_run = False
             for btitle, cols in spec():
                 block = Block(btitle, cols, list(tracks))
                 for track in tracks:
                     for j, col in enumerate(cols):
-                        rec = by_key.get((plant, track, col.perturb, col.vehicle, col.controller))
+                        recs = by_key.get((plant, track, col.perturb, col.vehicle, col.controller))
                         pv = paper.get((ptable, track, col.perturb, col.vehicle, col.controller, col.segment, col.metric))
-                        if rec is None:
+                        if recs is None:
                             cell = Cell(None, pv, "missing")
                         else:
-                            v = metric_value(rec["results"], col.metric, col.segment)
-                            ok = rec["status"] == "ok"
-                            cell = Cell(v if ok else None, pv, rec["status"], incomplete=None if ok else v,
-                                        record=dict(rec))
-                            if ok and v is None:
-                                cell.status = "n/a"  # e.g. no turn on the track, no GVM in the run
+                            cell = seed_cell(recs, col, pv)
                             any_run = True
                         block.cells[(track, j)] = cell
                 # drop extra tracks (not in the paper) that have no run in this block
@@ -333,6 +389,44 @@ def build_tables(records: Sequence[Mapping], paper_rows: Iterable[Mapping]) -> l
             if any_run:
                 tables.append(Table(key, number, title, plant, ptable, blocks, mark, note, decimals))
     return tables
+
+
+def seed_cell(recs: Sequence[Mapping], col: Column, paper: float | None) -> Cell:
+    """The cell of ``col`` from its runs: one run as it is; several controller seeds as their median,
+    a seed that did not complete the lap counting as the highest value (so the cell is a lap lost
+    when more than half of the seeds lost it), with the range over the seeds that completed it, the
+    worst seed and how many seeds lost the lap. The record shown is the median seed's."""
+    def one(rec):
+        v = metric_value(rec["results"], col.metric, col.segment)
+        ok = rec["status"] == "ok"
+        return v, ok
+
+    if len(recs) == 1:
+        rec = recs[0]
+        v, ok = one(rec)
+        cell = Cell(v if ok else None, paper, rec["status"], incomplete=None if ok else v, record=dict(rec))
+        if ok and v is None:
+            cell.status = "n/a"  # e.g. no turn on the track, no GVM in the run
+        return cell
+    vals = [one(r) for r in recs]
+    if all(ok and v is None for v, ok in vals):
+        return Cell(None, paper, "n/a", record=dict(recs[0]), seeds=len(recs), runs=[dict(r) for r in recs])
+    key = [(v if ok and v is not None else math.inf) for v, ok in vals]
+    order = sorted(range(len(recs)), key=lambda i: key[i])
+    n = len(order)
+    lo_i, hi_i = order[(n - 1) // 2], order[n // 2]
+    median = 0.5 * (key[lo_i] + key[hi_i])
+    done = [k for k in key if math.isfinite(k)]
+    worst = max(range(n), key=lambda i: key[i])
+    shown = recs[lo_i]
+    cell = Cell(median if math.isfinite(median) else None, paper, "ok", record=dict(shown), seeds=n,
+                ours_min=min(done) if done else None, ours_max=max(done) if done else None,
+                worst_seed=recs[worst].get("seed"), seeds_lost=n - len(done), runs=[dict(r) for r in recs])
+    if not math.isfinite(median):  # more than half the seeds lost the lap: the cell did
+        lost = [recs[i]["status"] for i in order if not math.isfinite(key[i])]
+        cell.status = max(set(lost), key=lost.count)
+        cell.record = dict(recs[order[-1]])
+    return cell
 
 
 def _mark(block: Block, mark: str) -> None:
@@ -392,6 +486,9 @@ def cell_text(cell: Cell, decimals: int = 4, markdown: bool = True) -> str:
         ours = f"{b}{ours}{b}" if cell.ours_mark else ours
     else:
         ours = cell.status
+    if cell.seeds > 1:  # median [range], seeds (and laps lost)
+        rng = f"{fmt(cell.ours_min, decimals)}-{fmt(cell.ours_max, decimals)}" if cell.ours_min is not None else "-"
+        ours += f" [{rng}, {cell.seeds} seeds" + (f", {cell.seeds_lost} lost" if cell.seeds_lost else "") + "]"
     paper = fmt(cell.paper, decimals)
     paper = f"{b}{paper}{b}" if cell.paper_mark and cell.paper is not None else paper
     return f"{ours} ({paper})"
@@ -452,7 +549,8 @@ def _group_name(headers: Sequence[str]) -> str:
 
 
 CELL_COLUMNS = ("table", "plant", "track", "perturbation", "vehicle", "controller", "segment", "metric",
-                "ours", "paper", "status", "ours_incomplete", "ours_marked", "paper_marked", "mark", "job_dir")
+                "ours", "paper", "status", "ours_incomplete", "ours_marked", "paper_marked", "mark", "job_dir",
+                "seeds", "ours_min", "ours_max", "worst_seed", "seeds_lost")
 
 
 def cell_rows(tables: Sequence[Table]) -> list[dict]:
@@ -469,6 +567,8 @@ def cell_rows(tables: Sequence[Table]) -> list[dict]:
                         "metric": col.metric, "ours": c.ours, "paper": c.paper, "status": c.status,
                         "ours_incomplete": c.incomplete, "ours_marked": c.ours_mark, "paper_marked": c.paper_mark,
                         "mark": t.mark, "job_dir": (c.record or {}).get("job_dir"),
+                        "seeds": c.seeds, "ours_min": c.ours_min, "ours_max": c.ours_max, "worst_seed": c.worst_seed,
+                        "seeds_lost": c.seeds_lost,
                     })
     return out
 
@@ -578,6 +678,26 @@ def summary_lines(tables: Sequence[Table]) -> list[str]:
                 lines.append(f"- **GVM**: one-step position RMSE {min(ours):.4f}-{max(ours):.4f} m on {len(ours)} "
                              f"tracks, mean {sum(ours) / len(ours):.4f} m (paper: {min(paper):.3f}-{max(paper):.3f} m, "
                              f"mean {sum(paper) / len(paper):.3f} m).")
+        tof = _find(tables, "offset_free", plant)
+        if tof is not None:
+            parts = []
+            for pert in PERTURBATIONS:
+                words = []
+                for block, metric in zip(tof.blocks, ("mle_m", "rmse_m", "max_steer_rate_rad_s")):
+                    idx = _col_index(block, perturb=pert)
+                    pairs = [(block.cells[(t, idx["mpc_offset_free"])], block.cells[(t, idx["mpc"])]) for t in TRACKS]
+                    pairs = [(a.ours, b.ours) for a, b in pairs if a.status == "ok" and b.status == "ok"
+                             and a.ours is not None and b.ours is not None]
+                    if pairs:
+                        lower = sum(a < b for a, b in pairs)
+                        ratio = statistics.median(a / b for a, b in pairs) if all(b for _, b in pairs) else None
+                        words.append(f"{label(metric).split()[0] if metric != 'max_steer_rate_rad_s' else 'max steer rate'} "
+                                     f"lower on {lower} of {len(pairs)}"
+                                     + (f" (median ratio {ratio:.2f})" if ratio is not None else ""))
+                if words:
+                    parts.append(f"{pert}: " + ", ".join(words))
+            if parts:
+                lines.append("- **Offset-free MPC against the paper's MPC** (ours): " + "; ".join(parts) + ".")
         t6 = _find(tables, "table6", plant)
         if t6 is not None:
             parts = []
@@ -602,8 +722,8 @@ def summary_lines(tables: Sequence[Table]) -> list[str]:
 
 # --------------------------------------------------------------------------------- run index
 
-INDEX_COLUMNS = ("job_dir", "plant", "track", "perturb", "vehicle", "controller", "status", "used", "tables",
-                 "seed", "steps", "lap_time_s", "wall_s", "overrides", "python", "torch", "torchrl",
+INDEX_COLUMNS = ("job_dir", "plant", "track", "perturb", "vehicle", "controller", "controller_seed", "status",
+                 "used", "tables", "seed", "steps", "lap_time_s", "wall_s", "overrides", "python", "torch", "torchrl",
                  "tensordict")
 
 
@@ -613,9 +733,9 @@ def run_index_rows(records: Sequence[Mapping], tables: Sequence[Table], root: st
     for t in tables:
         for block in t.blocks:
             for cell in block.cells.values():
-                if cell.record is not None:
-                    feeds.setdefault(_rid(cell.record), set()).add(t.number)
-    order = {n: i for i, n in enumerate(("II", "III", "IV", "V", "VI"))}
+                for rec in cell.records():
+                    feeds.setdefault(_rid(rec), set()).add(t.number)
+    order = {n: i for i, n in enumerate(("II", "III", "IV", "V", "VI", "VII"))}
     out = []
     def rank(value, known):
         return (known.index(value), "") if value in known else (len(known), str(value))
@@ -632,7 +752,8 @@ def run_index_rows(records: Sequence[Mapping], tables: Sequence[Table], root: st
                 pass
         out.append({
             "job_dir": job, "plant": r.get("plant"), "track": r.get("track"), "perturb": r.get("perturb"),
-            "vehicle": r.get("vehicle"), "controller": r.get("controller"), "status": r.get("status"),
+            "vehicle": r.get("vehicle"), "controller": r.get("controller"), "controller_seed": r.get("seed"),
+            "status": r.get("status"),
             "used": "yes" if r.get("used", True) else "superseded",
             "tables": ",".join(sorted(feeds.get(_rid(r), ()), key=order.get)) if r.get("used", True) else "",
             "seed": res.get("seed", _get(r.get("config"), "run", "seed")), "steps": res.get("steps"),
@@ -652,7 +773,8 @@ def _track_order(track: str | None) -> tuple:
 
 
 def _controller_order(controller: str | None) -> tuple:
-    return (CONTROLLERS.index(controller), "") if controller in CONTROLLERS else (len(CONTROLLERS), str(controller))
+    known = CONTROLLERS + EXTRA_CONTROLLERS
+    return (known.index(controller), "") if controller in known else (len(known), str(controller))
 
 
 def markdown_table(rows: Sequence[Mapping], columns: Sequence[str], floats: int = 4) -> list[str]:
@@ -757,19 +879,46 @@ def _load_track(rec: Mapping):
         from glc_torchrl.tracks import load_track
 
         tcfg = _get(rec.get("results"), "config", "track") or {}
-        spec = tcfg.get("path") or tcfg.get("name") or rec["track"]
+        # a named track: the record's (a batched row's config once named the job's first track)
+        spec = tcfg.get("path") or rec.get("track") or tcfg.get("name")
         return load_track(spec, source=tcfg.get("source", "auto"), ds_m=float(tcfg.get("ds_m", 1.0)),
                           default_width_m=float(tcfg.get("default_width_m", 12.0)), allow_download=False)
     except Exception:  # noqa: BLE001  (figures fall back to the trace)
         return None
 
 
+def median_run(runs: Sequence[Mapping]) -> Mapping:
+    """Of a cell's runs over seeds, the one of the median overall MLE (a lap lost counts as the
+    highest; the lower middle for an even count): the run ``build_tables`` shows for the cell."""
+    if len(runs) == 1:
+        return runs[0]
+    def key(r):
+        v = metric_value(r.get("results"), "mle_m") if r.get("status") == "ok" else None
+        return math.inf if v is None else v
+
+    order = sorted(runs, key=lambda r: (r.get("seed") is None, r.get("seed") or 0))
+    return sorted(order, key=key)[(len(order) - 1) // 2]
+
+
+def steer_rate(t_s, steer_rad):
+    """(times, |steering rate| in rad/s) between consecutive samples: the quantity whose maximum is
+    ``max_steer_rate_rad_s`` (glc_torchrl.metrics)."""
+    import numpy as np
+
+    t, d = np.asarray(t_s, dtype=float), np.asarray(steer_rad, dtype=float)
+    if t.size < 2:
+        return t[:0], d[:0]
+    return t[1:], np.abs(np.diff(d)) / np.diff(t)
+
+
 def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, load_tracks: bool = True) -> list[Path]:
     """PNG figures from the trace.csv files of the records (runs of the base car):
 
-    - ``errors_<plant>_<perturb>_<track>.png``: |lateral error| and steering command over time for
-      the three controllers (the paper's Figs. 7-9);
-    - ``map_<plant>_<perturb>_<track>.png``: the path of each controller coloured by |lateral error|;
+    - ``errors_<plant>_<perturb>_<track>.png``: |lateral error|, steering command and steering rate
+      |d delta / dt| (what Table III's maxima are taken from, each controller's peak marked) over time
+      for the controllers (the paper's Figs. 7-9, plus the rate);
+    - ``map_<plant>_<perturb>_<track>.png``: the path of each controller coloured by |lateral error|,
+      the colour scale up to the true peak of all of them, each controller's peak marked and labelled;
     - ``curvature_<track>.png``: the track's curvature over s with the 0.03 1/m straight / turn
       threshold (from the track file when it is available here, else from a trace).
     """
@@ -783,9 +932,9 @@ def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, loa
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     used = [r for r in records if r.get("used", True) and r.get("trace_csv") and r.get("vehicle") == BASE_VEHICLE]
-    groups: dict[tuple, dict[str, Mapping]] = {}
+    groups: dict[tuple, dict[str, list[Mapping]]] = {}
     for r in used:
-        groups.setdefault((r["plant"], r["perturb"], r["track"]), {})[r["controller"]] = r
+        groups.setdefault((r["plant"], r["perturb"], r["track"]), {}).setdefault(r["controller"], []).append(r)
     track_cache: dict[str, Any] = {}
     track_rec: dict[str, Mapping] = {}
     for r in records:
@@ -798,24 +947,45 @@ def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, loa
         return track_cache[name]
 
     trace_for_curvature: dict[str, Any] = {}
-    for (plant, pert, track), runs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], _track_order(kv[0][2]))):
+    for (plant, pert, track), seeded in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], _track_order(kv[0][2]))):
+        runs = {c: median_run(rs) for c, rs in seeded.items()}  # over seeds: the median seed's run
         traces = {c: _read_trace(runs[c]["trace_csv"]) for c in sorted(runs, key=_controller_order)}
         traces = {c: df for c, df in traces.items() if df is not None}
+        # over seeds: the range of every seed's trace, step by step (up to the shortest)
+        bands = {c: [df for df in (_read_trace(r["trace_csv"]) for r in seeded[c]) if df is not None]
+                 for c in traces if len(seeded[c]) > 1}
         if not traces:
             continue
         trace_for_curvature.setdefault(track, next(iter(traces.values())))
-        fig, axes = plt.subplots(2, 1, figsize=(11, 5.5), sharex=True)
+        fig, axes = plt.subplots(3, 1, figsize=(11, 7.5), sharex=True)
         for c, df in traces.items():
             st = runs[c]["status"]
             name = label(c) + ("" if st == "ok" else f" ({st})")
-            axes[0].plot(df["t"], df["lateral_error_m"].abs(), lw=0.8, color=COLORS.get(c), label=name)
-            axes[1].plot(df["t"], df["steer_cmd"], lw=0.8, color=COLORS.get(c), label=name)
+            t = df["t"].to_numpy()
+            if c in bands and len(bands[c]) > 1:
+                name += f" (median of {len(seeded[c])} seeds, band: their range)"
+                L = min(len(b) for b in bands[c])
+                errs = np.stack([b["lateral_error_m"].abs().to_numpy()[:L] for b in bands[c]])
+                rates = np.stack([steer_rate(b["t"].to_numpy()[:L], b["steer_cmd"].to_numpy()[:L])[1] for b in bands[c]])
+                tb = bands[c][0]["t"].to_numpy()[:L]
+                axes[0].fill_between(tb, errs.min(0), errs.max(0), color=COLORS.get(c), alpha=0.2, lw=0)
+                if rates.shape[1]:
+                    axes[2].fill_between(tb[1:], rates.min(0), rates.max(0), color=COLORS.get(c), alpha=0.2, lw=0)
+            axes[0].plot(t, df["lateral_error_m"].abs(), lw=0.8, color=COLORS.get(c), label=name)
+            axes[1].plot(t, df["steer_cmd"], lw=0.8, color=COLORS.get(c), label=name)
+            t_rate, rate = steer_rate(t, df["steer_cmd"].to_numpy())
+            if rate.size:
+                k = int(np.argmax(rate))
+                axes[2].plot(t_rate, rate, lw=0.8, color=COLORS.get(c), label=f"{name}: max {rate[k]:.3f} rad/s")
+                axes[2].plot(t_rate[k], rate[k], "v", color=COLORS.get(c), ms=6)
         axes[0].set_ylabel("|lateral error| (m)")
         axes[1].set_ylabel("steering command (rad)")
-        axes[1].set_xlabel("time (s)")
+        axes[2].set_ylabel("|steering rate| (rad/s)")
+        axes[2].set_xlabel("time (s)")
         axes[0].legend(loc="upper right", fontsize=8)
+        axes[2].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{label(track)}, perturbation {pert}, plant {plant}: (a) absolute lateral error, "
-                          f"(b) steering command", fontsize=10)
+                          f"(b) steering command, (c) steering rate (peaks marked)", fontsize=10)
         for ax in axes:
             ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -827,7 +997,8 @@ def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, loa
         tr = get_track(track)
         n = len(traces)
         fig, axes = plt.subplots(1, n, figsize=(5.0 * n, 4.6), squeeze=False)
-        vmax = max(float(np.nanpercentile(df["lateral_error_m"].abs(), 99.5)) for df in traces.values()) or 1e-3
+        # the true peak: a percentile cap would show a 0.57 m peak as a fraction of it
+        vmax = max(float(np.nanmax(df["lateral_error_m"].abs())) for df in traces.values()) or 1e-3
         sc = None
         for ax, (c, df) in zip(axes[0], traces.items()):
             if tr is not None:
@@ -836,8 +1007,11 @@ def write_figures(records: Sequence[Mapping], out_dir: str | os.PathLike, *, loa
             sc = ax.scatter(df["x"], df["y"], c=df["lateral_error_m"].abs(), s=1.5, cmap="viridis", vmin=0.0,
                             vmax=vmax, zorder=2)
             ax.plot(df["x"].iloc[0], df["y"].iloc[0], "k>", ms=6, zorder=3)
+            err = df["lateral_error_m"].abs().to_numpy()
+            k = int(np.nanargmax(err))
+            ax.plot(df["x"].iloc[k], df["y"].iloc[k], "x", color="tab:red", ms=9, mew=2, zorder=4)
             st = runs[c]["status"]
-            ax.set_title(label(c) + ("" if st == "ok" else f" ({st})"), fontsize=10)
+            ax.set_title(label(c) + ("" if st == "ok" else f" ({st})") + f": peak {err[k]:.3f} m (x)", fontsize=10)
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
@@ -934,8 +1108,8 @@ def write_report(folder: str | os.PathLike, *, out: str | os.PathLike | None = N
     if absent:
         lines += [f"Not in these runs: {', '.join(absent)}.", ""]
     extra = sorted({(r["controller"], r["perturb"], r["vehicle"]) for r in records if r["used"]
-                    and not any(cell.record is not None and cell.record.get("job_dir") == r["job_dir"]
-                                for t in tables for b in t.blocks for cell in b.cells.values())},
+                    and not any(rec.get("job_dir") == r["job_dir"]
+                                for t in tables for b in t.blocks for cell in b.cells.values() for rec in cell.records())},
                    key=str)
     if extra:
         lines += ["Runs outside the paper's tables (in the run index): "

@@ -109,7 +109,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
                    seed=cfg.run.seed, row_track=world.row_track)
     policy = TimedModule(make_policy(cfg.controller, env,
                                      nominal_params=make_perturbed_params(world.vehicles[0], "none", 1),
-                                     vehicle_name=world.cells[0].vehicle if world.cells else cfg.vehicle.name))
+                                     vehicle_name=world.cells[0].vehicle if world.cells else cfg.vehicle.name,
+                                     row_seeds=[c.seed for c in world.cells] if world.cells else None))
     learners = [m for m in policy.modules() if callable(getattr(m, "online_update", None))]
 
     B = env.batch_size[0]
@@ -376,6 +377,10 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, e
         _mark_end(cell, trace, interrupt, error)
         cell.update(track=c.track, vehicle=c.vehicle, perturb=c.perturb_label,
                     perturbations=[q.describe() for q in from_config(c.perturb)])
+        cell["config"]["track"]["name"] = c.track  # the row's track, as its own run's config would say
+        if c.seed is not None:  # the row's controller seed (run.rows.seed), as its config would say
+            cell["controller_seed"] = c.seed
+            cell["config"]["controller"]["seed"] = c.seed
         _merge_run_stats(cell, policy)
         rows = (cell.get("gvm") or {}).get("rows")
         if isinstance(rows, list) and len(rows) == n:
@@ -394,7 +399,7 @@ def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, e
                 mcap.close()
         write_results_json(row_dir / "results.json", cell)
         cells.append(cell)
-        index.append({"row": i, "track": c.track, "vehicle": c.vehicle, "perturb": c.perturb_label,
+        index.append({"row": i, "track": c.track, "vehicle": c.vehicle, "perturb": c.perturb_label, "seed": c.seed,
                       "dir": str(row_dir.relative_to(out)),
                       "terminated_reason": cell["terminated_reason"]})
     write_results_json(out / "batch_index.json", {"rows": index, "wall_s": wall_s,

@@ -178,6 +178,25 @@ def test_paper_batched_covers_the_same_cells_as_paper():
     assert cells == {(*k, t) for k in EXPECTED["paper"] for t in TRACKS}
 
 
+@pytest.mark.parametrize("name, seeds", [("paper_offset_free", [None]), ("paper_seeds", [0, 1, 2, 3, 4])])
+def test_paper_with_offset_free_mpc_and_with_seeds_covers_the_papers_cells_and_more(name, seeds):
+    """paper_offset_free: paper_batched's 66 cells plus the offset-free MPC's 18 (6 jobs);
+    paper_seeds: the same with every GLC cell over seeds 0-4 (one row per cell and seed)."""
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("config", overrides=[f"+experiment={name}"], return_hydra_config=True)
+        jobs = _jobs(cfg)
+        assert len(jobs) == 6
+        cells = set()
+        for job in jobs:
+            c = compose("config", overrides=[f"+experiment={name}", *job])
+            rows = row_cells(c)
+            want = seeds if c.controller.name == "glc" else [None]
+            assert sorted({r.seed for r in rows}, key=str) == sorted(want, key=str), job
+            cells |= {(c.controller.name, r.perturb_label, r.vehicle, r.track) for r in rows}
+    extra = {("mpc_offset_free", p, "tesla_model3", t) for p in ("none", "D1", "D2") for t in TRACKS}
+    assert cells == {(*k, t) for k in EXPECTED["paper"] for t in TRACKS} | extra
+
+
 def test_robustness_covers_the_issue_conditions_on_six_tracks_for_three_controllers():
     """experiment=robustness: 6 jobs (controller x half of the tracks) whose rows are the tracks x
     18 conditions; each condition parses into the perturbation it names."""

@@ -307,6 +307,65 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
         run(cfg, tmp_path / "c")
 
 
+def test_rows_over_seeds_pretrain_the_missing_seeds_in_one_batch(tmp_path, tracks_dir, monkeypatch):
+    """``run.rows.seed=[0, 1]``: the two seeds pre-train in one batched learner and write the two
+    files that ``controller.seed=0`` / ``=1`` use; each row learns from its seed's networks; a
+    single run of seed 1 then loads the file the batch wrote; a second batched run loads both."""
+    import envs.pretraining as pre
+    from envs.builders import glc_checkpoint_path, make_glc_learner
+    from envs.plants import make_plant
+    from glc_torchrl.vehicles import make_params
+    from launch.run import run
+
+    monkeypatch.setenv("GLC_CACHE_DIR", str(tmp_path / "cache"))
+    calls = []
+    real = pre.pretrain_learner
+    monkeypatch.setattr(pre, "pretrain_learner", lambda learner, *a, **k: calls.append((learner.E, k.get("seeds")))
+                        or real(learner, *a, **k))
+    cfg = _glc_cfg(["controller.online=false", "run.rows.perturb=[none,D1]", "run.rows.seed=[1,0]"])
+    res = run(cfg, tmp_path / "a")
+    assert calls == [(2, [1, 0])]  # one batched pre-training of both seeds
+    rows = sorted((tmp_path / "a" / "rows").iterdir())
+    assert [r.name for r in rows] == ["0_kyalami_none_tesla_model3_s1", "1_kyalami_none_tesla_model3_s0",
+                                      "2_kyalami_D1_tesla_model3_s1", "3_kyalami_D1_tesla_model3_s0"]
+    cells = [__import__("json").loads((r / "results.json").read_text()) for r in rows]
+    assert [c["controller_seed"] for c in cells] == [1, 0, 1, 0]
+    assert [c["config"]["controller"]["seed"] for c in cells] == [1, 0, 1, 0]
+    nominal = make_params(get_vehicle("tesla_model3"), 1, dtype=torch.float64)
+    files = {sd: glc_checkpoint_path(_glc_cfg([f"controller.seed={sd}"]).controller, nominal, "dynamic", 0.1,
+                                     "tesla_model3") for sd in (0, 1)}
+    assert all(f.is_file() for f in files.values()) and files[0] != files[1]
+    assert cells[0]["glc"]["checkpoints"] == [str(files[1]), str(files[0]), str(files[1]), str(files[0])]
+    # the single run of seed 1 loads the batch's file: the same networks
+    single, _, info = make_glc_learner(_glc_cfg(["controller.seed=1"]).controller, make_plant("dynamic"), nominal, 0.1,
+                                       vehicle_name="tesla_model3")
+    assert info["source"] == "loaded" and len(calls) == 1
+    state = torch.load(files[1], weights_only=False)
+    assert torch.equal(single.weights["glc"][0], state["weights"]["glc"][0])
+    assert state["pretrain"]["seed"] == 1 and state["pretrain"]["batched_seeds"] == [1, 0]
+    assert not torch.equal(state["weights"]["glc"][0], torch.load(files[0], weights_only=False)["weights"]["glc"][0])
+    again = run(cfg, tmp_path / "b")
+    assert len(calls) == 1 and again["rows"][0]["seed"] == 1  # both loaded
+    b0 = __import__("json").loads((tmp_path / "b" / "rows" / rows[0].name / "results.json").read_text())
+    assert b0["glc"]["source"] == "loaded" and b0["metrics"]["overall"] == cells[0]["metrics"]["overall"]
+
+
+def test_rows_over_seeds_are_refused_for_deterministic_controllers():
+    from envs.run_checks import check_run_config
+    from glc_torchrl.validation import ConfigValueError
+
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    for ctrl, seeds in (("mpc", "[0,1]"), ("glc", "[0,0]"), ("glc", "[-1]")):
+        with initialize_config_dir(config_dir=str(conf), version_base=None):
+            cfg = compose(config_name="config", overrides=[f"controller={ctrl}", f"run.rows.seed={seeds}"])
+        with pytest.raises(ConfigValueError, match="run.rows.seed"):
+            check_run_config(cfg)
+
+
 @pytest.mark.slow  # 30 s: two CLI processes with pre-training
 def test_pretrain_cli_writes_the_checkpoint_run_loads(tmp_path, tracks_dir):
     import subprocess

@@ -101,6 +101,57 @@ def test_straight_line_converges_from_an_offset():
     assert ctrl.stats()["solver_failures"] == 0
 
 
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_offset_free_mpc_removes_a_steering_offset(plant):
+    """D1's mechanism (a steering offset on the action channel): the paper's MPC keeps a steady
+    lateral offset on a straight, the offset-free one estimates the offset and drives it out."""
+    from envs.perturbations.steer_offset import SteerOffset
+
+    params = make_perturbed_params(get_vehicle("tesla_model3"), [SteerOffset(offset_deg=2.5)], 1)
+    track = long_straight_track()
+    tail = {}
+    for model in ("none", "steer_offset"):
+        env = TrackEnv(track, build_reference(track), make_plant(plant), params, seed=0, start_s_m=20.0)
+        policy, ctrl = _policy(make_mpc(solver=_fast_solver(), disturbance_model=model, disturbance_tau_s=1.0))
+        ro = _rollout(env, policy, 300)
+        e = ro["next", "lateral_error_m"][0].numpy()
+        assert len(e) == 300
+        tail[model] = np.abs(e[-100:]).max()
+        _check_limits(ro["steer_cmd_rad"][0].numpy())
+        if model == "steer_offset":
+            est = ctrl.stats()["disturbance_rad"][0]
+            assert est == pytest.approx(math.radians(2.5), rel=0.05)
+        else:
+            assert ctrl.stats()["disturbance_rad"] is None
+    assert tail["none"] > 0.02  # the paper's MPC: a steady offset (r_steer against the position cost)
+    assert tail["steer_offset"] < 0.2 * tail["none"] and tail["steer_offset"] < 5e-3
+
+
+def test_offset_free_mpc_without_offset_steers_as_the_papers_mpc():
+    """No perturbation on the kinematic plant (the MPC's own model plus a steering lag): from a 1 m
+    start offset on the straight the estimate sees only the lag of the correction (a few
+    milliradians for a moment) and decays to nothing; the path stays within 3 cm of the paper's
+    MPC's over the 1 m correction (1.7 cm here) and both settle on the line."""
+    env = _env(long_straight_track(), start_s_m=20.0)
+    steer, err = {}, {}
+    for model in ("none", "steer_offset"):
+        policy, ctrl = _policy(make_mpc(solver=_fast_solver(), disturbance_model=model))
+        ro = _rollout(env, policy, 300, _offset_start(env, 1.0))
+        steer[model] = ro["steer_cmd_rad"][0].numpy()
+        err[model] = ro["next", "lateral_error_m"][0].numpy()
+    assert abs(ctrl.stats()["disturbance_rad"][0]) < 1e-6
+    assert np.abs(err["steer_offset"] - err["none"]).max() < 0.03
+    _check_limits(steer["steer_offset"])
+    assert max(np.abs(e[-100:]).max() for e in err.values()) < 5e-3
+
+
+def test_bad_disturbance_options_are_errors():
+    with pytest.raises(ValueError, match="disturbance_model"):
+        MPCController(disturbance_model="lateral")
+    with pytest.raises(ValueError, match="disturbance_tau_s"):
+        MPCController(disturbance_model="steer_offset", disturbance_tau_s=0.0)
+
+
 def test_circle_steady_state_and_heading_through_pi():
     track = circle_track(50.0)
     env = _env(track)
@@ -332,6 +383,20 @@ def test_controller_mpc_composes_and_each_available_solver_builds():
                     "controller.solver=osqp"]) if "osqp" in available_solvers() else None
     if cfg is not None:
         assert make_policy(cfg.controller, env)[0].module.solver_options == {"osqp": {"eps_abs": 1e-5}}
+
+
+def test_controller_mpc_offset_free_composes_as_the_mpc_with_an_estimate():
+    from envs.builders import make_policy
+
+    cfg = _compose(["controller=mpc_offset_free"])
+    base = _compose(["controller=mpc"])
+    assert cfg.controller.name == "mpc_offset_free" and cfg.controller.disturbance_model == "steer_offset"
+    assert base.controller.disturbance_model == "none"
+    same = {k for k in base.controller if k not in ("name", "disturbance_model")}
+    assert {k: cfg.controller[k] for k in same} == {k: base.controller[k] for k in same}  # the paper's MPC otherwise
+    lateral = make_policy(cfg.controller, _env(circle_track(50.0)))[0].module
+    assert isinstance(lateral, MPCController) and lateral.disturbance_model == "steer_offset"
+    assert (lateral.disturbance_tau_s, lateral.disturbance_max_lat_accel_m_s2) == (1.0, 2.0)
 
 
 def test_run_reports_mpc_figures(tmp_path, tracks_dir):

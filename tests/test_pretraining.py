@@ -108,11 +108,11 @@ def test_fit_gvm_lowers_its_loss_and_closed_loop_pretraining_moves_only_the_glc(
     assert stream.shape == (100,)
     learner = _learner()
     before = float(learner.evaluate("gvm", stream)["loss_gvm"][0])
-    after = fit_gvm(learner, stream, steps=20, batch_size=32)
+    (after,) = fit_gvm(learner, stream, steps=20, batch_size=32)
     assert after < before
     gvm0 = copy.deepcopy(learner.gvm.state_dict())
     glc0 = torch.cat([p.detach().reshape(-1).clone() for p in learner.glc.parameters()])
-    stats = pretrain_glc_closed_loop(learner, _params(), DT, 25, track_seed=2, lr_glc=1e-3)
+    (stats,) = pretrain_glc_closed_loop(learner, _params(), DT, 25, track_seed=2, lr_glc=1e-3)
     assert stats["steps"] == 25 and stats["resets"] + stats["laps"] >= 0 and np.isfinite(stats["rmse_m"])
     assert all(torch.equal(gvm0[k], v) for k, v in learner.gvm.state_dict().items())  # the GVM is frozen
     glc1 = torch.cat([p.detach().reshape(-1) for p in learner.glc.parameters()])
@@ -140,7 +140,7 @@ def test_finetune_gvm_fits_the_laps_with_its_own_optimiser_and_records_them(stad
                           pretrain_finetune_gvm_steps=15, pretrain_finetune_lr_gvm=1e-3, pretrain_gvm_batch=16)
     learner = _learner()
     gvm0 = copy.deepcopy(learner.gvm.state_dict())
-    out = pre.finetune_gvm(learner, cfg, plant, _params(), DT, dither)
+    (out,) = pre.finetune_gvm(learner, cfg, plant, _params(), DT, [dither])
     assert circuits[-1] == 2 and out["finetune_transitions"] == 70
     opt = learner.optimizers["gvm"]  # a fresh Adam at the fine-tune rate, stepped 15 times
     assert opt.lr == 1e-3 and int(opt.steps[0]) == 15
@@ -150,10 +150,53 @@ def test_finetune_gvm_fits_the_laps_with_its_own_optimiser_and_records_them(stad
         plant, _params(), DT, 30, track_seed=2, seed=1)]))["loss_gvm"][0])
     # same seed, same weights; zero steps: no change and no recording
     again = _learner()
-    pre.finetune_gvm(again, cfg, plant, _params(), DT, dither)
+    pre.finetune_gvm(again, cfg, plant, _params(), DT, [dither])
     assert all(torch.equal(learner.gvm.state_dict()[k], v) for k, v in again.gvm.state_dict().items())
     idle = _learner()
     n = len(circuits)
     assert pre.finetune_gvm(idle, SimpleNamespace(**{**vars(cfg), "pretrain_finetune_gvm_steps": 0}), plant,
-                            _params(), DT, dither) == {"finetune_transitions": 0}
+                            _params(), DT, [dither]) == [{"finetune_transitions": 0}]
     assert len(circuits) == n and all(torch.equal(gvm0[k], v) for k, v in idle.gvm.state_dict().items())
+
+
+def test_seeds_pretrained_in_one_batched_learner_are_the_single_seed_learners(stadium_track, monkeypatch):
+    """``pretrain_learner(..., seeds=[3, 5])`` on two learners (initialised with seeds 3 and 5) is
+    what two single pre-trainings of controller.seed = 3 and 5 give: per seed its own data and
+    minibatch draws, every stage batched (to the outcome rule: many Adam steps amplify rounding)."""
+    from types import SimpleNamespace
+
+    import envs.pretraining as pre
+
+    from numerics import assert_outcomes_close
+
+    monkeypatch.setattr(pre, "generate_procedural_track", lambda seed: stadium_track)
+    plant = make_plant("kinematic")
+    cfg = SimpleNamespace(seed=0, pretrain_track_seed=1, pretrain_steps=40, pretrain_dither_steps=30,
+                          pretrain_gvm_steps=3, pretrain_gvm_batch=16, pretrain_lr_gvm=1e-3,
+                          pretrain_finetune_dither_steps=20, pretrain_finetune_gvm_steps=2,
+                          pretrain_finetune_lr_gvm=3e-4, pretrain_glc_steps=2, pretrain_lr_glc=1e-3,
+                          pretrain_closed_loop_steps=10, pretrain_closed_loop_lr_glc=1e-5)
+    seeds = (3, 5)
+    singles = {}
+    for sd in seeds:
+        learner = _learner(sd)
+        singles[sd] = (learner, pre.pretrain_learner(learner, SimpleNamespace(**{**vars(cfg), "seed": sd}), plant,
+                                                     _params(), DT))
+    batched = OnlineGLCLearner.concat([_learner(sd) for sd in seeds])
+    outs = pre.pretrain_learner(batched, cfg, plant, _params(), DT, seeds=list(seeds))
+    assert [o["seed"] for o in outs] == list(seeds) and outs[0]["batched_seeds"] == list(seeds)
+    counts = ("transitions", "finetune_transitions", "closed_loop_steps", "closed_loop_resets", "closed_loop_laps")
+    figures = ("loss_gvm", "gvm_position_rmse_m", "prior_position_rmse_m", "finetune_loss_gvm",
+               "finetune_gvm_position_rmse_m", "closed_loop_max_lateral_error_m", "closed_loop_rmse_m")
+    for e, sd in enumerate(seeds):
+        learner, single = singles[sd]
+        assert {k: outs[e][k] for k in counts} == {k: single[k] for k in counts}
+        assert_outcomes_close({k: outs[e][k] for k in figures}, {k: single[k] for k in figures}, msg=f"seed {sd}")
+        for net in ("gvm", "glc"):
+            assert_outcomes_close(batched.weights[net][e].numpy(), learner.weights[net][0].numpy(),
+                                  msg=f"seed {sd} {net} weights")
+    assert outs[0]["loss_gvm"] != outs[1]["loss_gvm"]  # two seeds: two data sets, two networks
+    # one learner of a batched one is its checkpoint: rows([e]) keeps its weights and Adam state
+    one = batched.rows([1])
+    assert one.E == 1 and torch.equal(one.weights["glc"][0], batched.weights["glc"][1])
+    assert torch.equal(one.optimizers["glc"].state["exp_avg"][0], batched.optimizers["glc"].state["exp_avg"][1])

@@ -241,3 +241,81 @@ def test_a_failed_jobs_perturbation_label_from_its_raw_config():
     assert _perturb_label({"D1": {"kind": "steer_offset", "offset_deg": 2.5}, "D2": {"kind": "friction"}}) == "D1+D2"
     assert _perturb_label({"kind": "friction", "scale": 0.6, "D1": {"kind": "steer_offset"}}) == "friction+D1"
     assert _perturb_label({"name": "D2"}) == "D2"  # a sweep folder written before perturbation kinds
+
+
+def test_steering_rate_panel_is_the_metric_of_table_iii():
+    """The figures' steering-rate trace has the maximum the tables report (run_metrics)."""
+    from glc_torchrl.metrics import run_metrics
+    from glc_torchrl.report import steer_rate
+
+    rng = np.random.default_rng(0)
+    dt = 0.1
+    t = np.arange(500) * dt
+    steer = np.cumsum(rng.normal(0.0, 0.01, size=t.size))
+    t_rate, rate = steer_rate(t, steer)
+    m = run_metrics(np.zeros(t.size), np.zeros(t.size, dtype=bool), steer, dt)
+    assert t_rate.shape == rate.shape == (t.size - 1,)
+    assert rate.max() == pytest.approx(m["max_steer_rate_rad_s"], rel=1e-9)
+    assert steer_rate(t[:1], steer[:1])[1].size == 0
+
+
+def test_offset_free_mpc_gets_its_own_table_beside_the_papers_mpc(sweep):
+    """Table VII (ours) appears only when the offset-free MPC ran; it puts it beside MPC and GLC,
+    marks the best of the three, and the summary counts where it beats the paper's MPC."""
+    md = (write_report(sweep, figures=False)).read_text()
+    assert "Table VII" not in md
+    root = sweep / "2026-12-13_00-00-00"
+    for num, (track, mle) in enumerate((("montreal", 0.0200), ("kyalami", 0.0450)), start=100):
+        _job(root, num, track, "none", "mpc_offset_free", results=_results(track, "none", "mpc_offset_free", mle))
+    md = (write_report(sweep, figures=True)).read_text()
+    row = _row(md, "Table VII", "MLE (m)", "Montreal")
+    # none: GLC 0.03, MPC 0.05, offset-free 0.02 (best); D1 / D2 cells missing
+    assert "| Montreal | 0.0300 (–) | 0.0500 (–) | **0.0200** (–) |" in row
+    assert "0.0450 (–)" in _row(md, "Table VII", "MLE (m)", "Kyalami")
+    assert "**0.0400** (–)" in _row(md, "Table VII", "MLE (m)", "Kyalami")  # MPC best there
+    summary = md.split("## Summary")[1].split("## Tables")[0]
+    assert "Offset-free MPC against the paper's MPC" in summary and "none: MLE lower on 1 of 2" in summary
+    assert (sweep / "offset_free.csv").is_file()
+    assert "Table II" in md  # the paper's tables unchanged beside it
+    # the offset-free runs join the figures of their cell
+    assert (sweep / "figures" / "errors_dynamic_none_montreal.png").is_file()
+
+
+def test_glc_cells_over_seeds_are_medians_with_their_range_and_worst_seed(tmp_path):
+    """Three GLC seeds per cell: the table shows the median (a lost lap counts as the highest),
+    the range over the seeds that completed, how many lost the lap; cells.csv names the worst
+    seed; the counts and marks use the median; the figures draw the median seed with a band."""
+    root = tmp_path / "sweep"
+    num = 0
+
+    def job(track, controller, mle, seed=None, lap=True):
+        nonlocal num
+        res = _results(track, "none", controller, mle, lap=lap, reason="lap_completed" if lap else "off_track")
+        if seed is not None:
+            res["controller_seed"] = seed
+        _job(root, num, track, "none", controller if seed is None else f"{controller}", results=res)
+        num += 1
+
+    for sd, mle, lap in ((0, 0.020, True), (1, 0.050, True), (2, 0.300, False)):  # montreal: median 0.05
+        job("montreal", "glc", mle, sd, lap)
+    for sd, mle, lap in ((0, 0.020, True), (1, 0.900, False), (2, 0.900, False)):  # kyalami: 2 of 3 lost
+        job("kyalami", "glc", mle, sd, lap)
+    for track in ("montreal", "kyalami"):
+        job(track, "mpc", 0.040)
+        job(track, "stanley", 0.060)
+    md = write_report(root, figures=True).read_text()
+    row = _row(md, "Table II", "MLE (m)", "Montreal")
+    assert "0.0500 [0.0200-0.0500, 3 seeds, 1 lost]" in row
+    assert "**0.0400** (" in row  # MPC's 0.04 beats the GLC median 0.05 (not its best seed 0.02)
+    krow = _row(md, "Table II", "MLE (m)", "Kyalami")
+    assert "off_track [0.0200-0.0200, 3 seeds, 2 lost]" in krow
+    cells = list(csv.DictReader(open(root / "cells.csv")))
+    mont = next(c for c in cells if c["table"] == "II" and c["track"] == "montreal" and c["controller"] == "glc"
+                and c["metric"] == "mle_m" and c["segment"] == "overall")
+    assert (mont["seeds"], mont["worst_seed"], mont["seeds_lost"]) == ("3", "2", "1")
+    assert float(mont["ours"]) == 0.05 and mont["job_dir"].endswith("1_glc_montreal_none_tesla_model3_dynamic")
+    index = list(csv.DictReader(open(root / "run_index.csv")))
+    glc_rows = [r for r in index if r["controller"] == "glc"]
+    assert sorted(r["controller_seed"] for r in glc_rows) == ["0", "0", "1", "1", "2", "2"]
+    assert all(r["used"] == "yes" and "II" in r["tables"] for r in glc_rows)  # every seed feeds its cell
+    assert (root / "figures" / "errors_dynamic_none_montreal.png").is_file()

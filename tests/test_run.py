@@ -214,6 +214,7 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
         assert len(pd.read_csv(row_dir / "trace.csv")) == cell["steps"]
         single = run(_cfg([*base, f"track={t}", f"perturb={p}", "logger=results_only"]), tmp_path / f"{t}_{p}")
         assert (cell["track"], cell["perturb"], cell["vehicle"]) == (t, p, "tesla_model3")
+        assert cell["config"]["track"]["name"] == single["config"]["track"]["name"] == t  # the row's own track
         assert cell["steps"] == single["steps"]
         assert cell["metrics"]["reference_lap_time_s"] == single["metrics"]["reference_lap_time_s"]
         got = {k: cell["metrics"][k] for k in ("overall", "max_steer_rate_rad_s")}

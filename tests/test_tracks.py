@@ -363,3 +363,14 @@ def test_self_intersection_detector_works():
     t = np.linspace(0, 2 * np.pi, 200, endpoint=False) + 0.013  # crossing not at a vertex
     assert _segments_intersect(np.stack([np.sin(2 * t), np.sin(t)], 1))  # figure eight
     assert not _segments_intersect(np.stack([np.cos(t), np.sin(t)], 1))
+
+
+def test_procedural_names_are_the_generated_circuits():
+    """``procedural_<seed>`` (track=procedural, run.rows.track) loads the seeded procedural circuit."""
+    from glc_torchrl.tracks import generate_procedural_track
+
+    a, b = load_track("procedural_7", ds_m=2.0), generate_procedural_track(7, ds_m=2.0)
+    assert a.name == "procedural_7" and a.length_m == pytest.approx(b.length_m, rel=1e-12)
+    np.testing.assert_allclose(a.xy_m.numpy(), b.xy_m.numpy(), rtol=0, atol=1e-9)
+    with pytest.raises(TrackError, match="procedural_<seed>"):
+        load_track("procedural_x")

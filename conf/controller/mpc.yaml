@@ -19,6 +19,10 @@ integrator: rk4              # rk4 | euler discretisation of Eq. (1) at t_s
 substeps: 1
 speed_blend_tau_s: 1.0       # v_k = v_ref,k + (v_meas - v_ref,0) exp(-k t_s / tau)
 reference_sampling: arc_length  # arc_length (reference at the predicted arc length) | time (at k t_s)
+disturbance_model: none      # none (the paper's) | steer_offset: offset-free MPC (controller=mpc_offset_free)
+disturbance_tau_s: 1.0       # time constant of the steering-offset estimate (chosen on procedural circuits)
+disturbance_limit_rad: 0.2   # |estimate| <= this
+disturbance_max_lat_accel_m_s2: 2.0  # the estimate learns only below this lateral acceleration (no slip)
 speed:
   kp: 0.5
   ki: 0.1

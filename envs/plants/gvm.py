@@ -35,7 +35,8 @@ class GVMPlant(Plant):
     state_names = ("x_m", "y_m", "heading_rad", "speed_m_s", "yaw_rate_rad_s", "steer_rad")
     needs_observation = True
 
-    def __init__(self, gvm: GraphVehicleModel):
+    def __init__(self, gvm: GraphVehicleModel | list[GraphVehicleModel]):
+        """``gvm``: one GVM for every row, or one per row (E learners' GVMs, batched pre-training)."""
         self.gvm = gvm
 
     def initial_state(self, pose, speed_m_s, params):
@@ -50,7 +51,15 @@ class GVMPlant(Plant):
         throttle, brake = action[:, 1].clamp(0.0, 1.0), action[:, 2].clamp(0.0, 1.0)
         with torch.no_grad():
             x, ea = gvm_inputs_from_td(observation, steer, throttle, dt_s, dtype=torch.float32)
-            X_hat, _ = self.gvm(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)
+            if isinstance(self.gvm, (list, tuple)):
+                if len(self.gvm) != state.shape[0]:
+                    raise ValueError(f"gvm plant: {len(self.gvm)} GVMs for {state.shape[0]} rows")
+                # each row's own GVM; a GVM's rows are independent, so row e of its batch output is
+                # what it predicts for row e alone
+                X_hat = torch.stack([g(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)[0][e]
+                                     for e, g in enumerate(self.gvm)])
+            else:
+                X_hat, _ = self.gvm(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)
         yaw_rate = (X_hat[:, 2] - state[:, 2]) / dt_s
         return torch.cat([X_hat, yaw_rate.unsqueeze(-1), steer.unsqueeze(-1)], dim=-1)
 

@@ -30,6 +30,28 @@ k steps (``reference_sampling="arc_length"``, default), or at time k dt along th
 reference (``"time"``); both interpolate ``ref_window``. The reference heading is unwrapped against
 the car's heading before any use (the cost itself is on position only, so wrap never enters it).
 
+Offset-free option (``disturbance_model="steer_offset"``, ours, not the paper's; the controller
+``mpc_offset_free``): the textbook remedy for a steady offset, an integrating input disturbance in the
+prediction model, estimated online. The model steers with ``delta + d`` (the road wheels see the
+command plus an unknown constant ``d``, which is D1's mechanism); ``d`` is estimated from the
+measured yaw change over the last step, inverted through Eq. (1) (its yaw rate does not depend on the
+state, so the inversion is exact for the kinematic model at constant speed):
+
+    d_raw  = feedforward_steer(dtheta / (v_mean dt), L) - delta_prev
+    d_hat <- d_hat + (dt / disturbance_tau_s) (d_raw - d_hat)
+
+on each step that qualifies: mean speed at least 1 m/s and lateral acceleration
+``v_mean |dtheta| / dt`` at most ``disturbance_max_lat_accel_m_s2`` (where the tyres slip, Eq. (1)'s
+inversion reads the slip as an offset: on low friction that estimate fed on itself and left the
+track); ``|d_hat|`` is clipped to ``disturbance_limit_rad``. The gain is the steady-state gain of a
+Kalman filter for a random-walk ``d`` seen through white noise. (A diffuse prior, gain 1/n over the
+first steps, converged faster but read the plant's steering lag as offset and oscillated at the rate
+limit at the start of a D1 lap: docs/design_record.md.) The prediction rolls
+out ``U + d_hat`` and the steering penalty is on the road-wheel angle ``U + d_hat``, so on a straight
+the optimum is ``U = -d_hat`` with no residual offset; bounds and the rate limit stay on the command.
+Under other mismatch (understeer on low friction) ``d_hat`` acts as slow integral action on the
+heading residual.
+
 Failure: an exception, a non-success status or a non-finite solution counts as a solver failure,
 is logged, and the command falls back to the previous solution shifted by one step, then (once that
 is used up or absent) to straight ahead (0 rad, approached within the rate limit). The run never
@@ -80,6 +102,10 @@ WITHDRAWN_SOLVERS: dict[str, str] = {
 #: plugins whose zero-copy buffered call returns stale solutions in casadi 3.8.2 (checked in tests).
 _DIRECT_CALL_SOLVERS = frozenset({"hpipm"})
 REFERENCE_SAMPLINGS = ("arc_length", "time")
+#: none: the paper's MPC; steer_offset: offset-free MPC with an estimated steering offset (module doc)
+DISTURBANCE_MODELS = ("none", "steer_offset")
+#: below this mean speed (m/s) over a step the yaw change says too little about the steering
+_ESTIMATE_MIN_SPEED_M_S = 1.0
 INTEGRATORS = ("rk4", "euler")
 
 
@@ -267,6 +293,9 @@ class _RowState:
     lam_x: np.ndarray | None = None
     lam_a: np.ndarray | None = None
     shifts_left: int = 0  # fallback shifts still available in u_prev_sol
+    disturbance_rad: float = 0.0  # d_hat, the estimated steering offset (disturbance_model="steer_offset")
+    last_pose: np.ndarray | None = None  # pose and speed of the previous step, for the estimate
+    last_speed: float = 0.0
 
 
 @dataclass
@@ -288,6 +317,8 @@ class MPCController(nn.Module):
                  steer_rate_limit_rad_s: float = 0.5, solver: str = "qpoases", solver_options: dict | None = None,
                  warm_start: bool = True, integrator: str = "rk4", substeps: int = 1,
                  speed_blend_tau_s: float = 1.0, reference_sampling: str = "arc_length",
+                 disturbance_model: str = "none", disturbance_tau_s: float = 1.0,
+                 disturbance_limit_rad: float = 0.2, disturbance_max_lat_accel_m_s2: float = 2.0,
                  log_failures: int = 20):
         super().__init__()
         if horizon < 2:
@@ -301,6 +332,12 @@ class MPCController(nn.Module):
                              f"valid: {', '.join(REFERENCE_SAMPLINGS)}")
         if substeps < 1:
             raise ValueError(f"mpc: substeps must be >= 1, got {substeps}")
+        if disturbance_model not in DISTURBANCE_MODELS:
+            raise ValueError(f"mpc: unknown disturbance_model {disturbance_model!r}; "
+                             f"valid: {', '.join(DISTURBANCE_MODELS)}")
+        if not (disturbance_tau_s > 0 and disturbance_limit_rad >= 0 and disturbance_max_lat_accel_m_s2 > 0):
+            raise ValueError("mpc: disturbance_tau_s and disturbance_max_lat_accel_m_s2 must be > 0, "
+                             "disturbance_limit_rad >= 0")
         check_solver(solver)
         self.p = int(horizon)
         self.dt_s = float(dt_s)
@@ -312,6 +349,11 @@ class MPCController(nn.Module):
         self.speed_blend_tau_s = float(speed_blend_tau_s)
         self.reference_sampling = reference_sampling
         self.log_failures = int(log_failures)
+        self.disturbance_model = disturbance_model
+        self.disturbance_tau_s = float(disturbance_tau_s)
+        self.disturbance_limit_rad = float(disturbance_limit_rad)
+        self.disturbance_max_lat_accel_m_s2 = float(disturbance_max_lat_accel_m_s2)
+        self._r_steer = float(r_steer)
         self.rollout = make_rollout(self.p, self.dt_s, integrator, substeps)
         p = self.p
         w = np.full(2 * p, float(q_pos))
@@ -358,6 +400,8 @@ class MPCController(nn.Module):
             "fallbacks_straight": st.fallbacks_straight,
             "iterations_p50": float(np.median(it)) if it else None,
             "iterations_max": int(max(it)) if it else None,
+            "disturbance_model": self.disturbance_model,
+            "disturbance_rad": self.disturbances() if self.disturbance_model != "none" else None,
         }
 
     def run_stats(self) -> dict:
@@ -386,11 +430,35 @@ class MPCController(nn.Module):
         for i in range(B):
             t0 = time.perf_counter()
             row = self._row(i)
-            if int(steps_np[i]) == 0:  # new episode: no previous solution to shift
+            if int(steps_np[i]) == 0:  # new episode: no previous solution to shift, no estimate
                 row.u_prev_sol, row.lam_x, row.lam_a, row.shifts_left = None, None, None, 0
+                row.disturbance_rad, row.last_pose = 0.0, None
+            elif self.disturbance_model == "steer_offset":
+                self.estimate_disturbance(row, pose_np[i], float(v_np[i]), float(prev_np[i]), float(wb_np[i]))
             out[i] = self.solve_row(row, pose_np[i], float(v_np[i]), float(prev_np[i]), ref_np[i], float(wb_np[i]))
+            row.last_pose, row.last_speed = pose_np[i].copy(), float(v_np[i])
             self.stats_.step_times_s.append(time.perf_counter() - t0)
         return torch.as_tensor(out, dtype=pose.dtype, device=pose.device)
+
+    def estimate_disturbance(self, row: _RowState, pose: np.ndarray, v: float, u_prev: float,
+                             wheelbase_m: float) -> None:
+        """Update ``row.disturbance_rad`` from the yaw change since the previous step (module doc)."""
+        if row.last_pose is None or not (np.isfinite(pose).all() and math.isfinite(v) and math.isfinite(u_prev)):
+            return
+        v_mean = 0.5 * (v + row.last_speed)
+        if v_mean < _ESTIMATE_MIN_SPEED_M_S:
+            return
+        dtheta = math.remainder(float(pose[2] - row.last_pose[2]), 2.0 * math.pi)
+        if v_mean * abs(dtheta) / self.dt_s > self.disturbance_max_lat_accel_m_s2:
+            return
+        steer_seen = float(feedforward_steer(np.asarray(dtheta / (v_mean * self.dt_s)), wheelbase_m))
+        gain = min(1.0, self.dt_s / self.disturbance_tau_s)
+        d = row.disturbance_rad + gain * (steer_seen - u_prev - row.disturbance_rad)
+        row.disturbance_rad = float(np.clip(d, -self.disturbance_limit_rad, self.disturbance_limit_rad))
+
+    def disturbances(self) -> list[float]:
+        """The current steering-offset estimate of each row (rad; 0 without a disturbance model)."""
+        return [r.disturbance_rad for r in self._rows]
 
     def reference_points(self, pose: np.ndarray, v0: float, ref: np.ndarray, wheelbase_m: float):
         """Speed schedule V[p] and the reference R[2p] (x_1, y_1, ...), kappa[p] at the prediction steps."""
@@ -433,6 +501,7 @@ class MPCController(nn.Module):
         p = self.p
         st = self.stats_
         u_prev = float(np.clip(u_prev, -self.steer_limit, self.steer_limit)) if math.isfinite(u_prev) else 0.0
+        d = row.disturbance_rad  # 0 unless disturbance_model="steer_offset"
         try:
             if not (np.isfinite(pose).all() and math.isfinite(v0) and np.isfinite(ref).all()):
                 raise FloatingPointError("non-finite observation")
@@ -441,10 +510,10 @@ class MPCController(nn.Module):
             if row.u_prev_sol is not None:
                 ubar = np.concatenate([row.u_prev_sol[1:], row.u_prev_sol[-1:]])
             else:
-                ubar = np.clip(feedforward_steer(kappa, wheelbase_m), -self.steer_limit, self.steer_limit)
+                ubar = np.clip(feedforward_steer(kappa, wheelbase_m) - d, -self.steer_limit, self.steer_limit)
             rb = self._roll
             rb.args["z0"][:] = pose[:3]
-            rb.args["U"][:] = ubar
+            rb.args["U"][:] = ubar + d  # the road-wheel angles of the model: command + offset
             rb.args["V"][:] = V
             rb.args["L"][0] = wheelbase_m
             if rb() != 0:
@@ -456,6 +525,8 @@ class MPCController(nn.Module):
             JW = J.T * self._w
             H = 2.0 * (JW @ J) + self._h_const
             g = 2.0 * (JW @ r0) + self._g_prev * u_prev
+            if d != 0.0:  # r_steer on the road-wheel angle U + d: its linear term
+                g = g + 2.0 * self._r_steer * d
             lba = np.full(p, -self.rate_step)
             uba = np.full(p, self.rate_step)
             lba[0] += u_prev

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from glc_torchrl.compiling import MaybeCompiled, compiler_available
-from glc_torchrl.learning.stacked_adam import StackedAdam, adam_step_
+from glc_torchrl.learning.stacked_adam import ROW_STATE, StackedAdam, adam_step_
 from glc_torchrl.learning.stacked_weights import FlatLayout
 from glc_torchrl.models.glc import GraphLateralController
 from glc_torchrl.models.gvm import GraphVehicleModel
@@ -313,6 +313,51 @@ class OnlineGLCLearner:
         for net in NETS:
             new.optimizers[net] = self.optimizers[net].repeated(num_learners, new.weights[net])
         return new
+
+    def rows(self, index: Sequence[int], compile: bool | None = None) -> "OnlineGLCLearner":
+        """A learner of the learners ``index`` of this one (in that order; repeats allowed): their
+        weights, optimiser states, gates and settings. ``rows([e])`` is learner e alone (its
+        checkpoint); ``rows([0] * n)`` is ``replicated(n)``."""
+        index = [int(e) for e in index]
+        if not index or min(index) < 0 or max(index) >= self.E:
+            raise ValueError(f"rows: indices must be in [0, {self.E}), got {index}")
+        new = OnlineGLCLearner(self.gvm, self.glc, self.t_s, num_learners=len(index),
+                               gvm_epsilon=self.gvm_epsilon[index].tolist(), train_gvm=self.train_gvm,
+                               train_glc=self.train_glc, compile=bool(self.compiled) if compile is None else compile,
+                               glc_loss=type(self.glc_loss), **self.settings)
+        with torch.no_grad():
+            for net in NETS:
+                new.weights[net].copy_(self.weights[net][index])
+                new.optimizers[net] = self.optimizers[net].rows(index, new.weights[net])
+        new.num_updates = self.num_updates
+        new.num_gvm_steps = self.num_gvm_steps[index].clone()
+        return new
+
+    @classmethod
+    def concat(cls, learners: Sequence["OnlineGLCLearner"], compile: bool | None = None) -> "OnlineGLCLearner":
+        """One learner of the learners of ``learners`` in order (same networks' architecture and
+        settings, e.g. one per seed): their weights and optimiser states, stacked."""
+        first = learners[0]
+        for other in learners[1:]:
+            if other.signature() != first.signature() or other.settings != first.settings \
+                    or type(other.glc_loss) is not type(first.glc_loss):
+                raise ValueError("concat: the learners differ in architecture or settings")
+        E = sum(x.E for x in learners)
+        out = OnlineGLCLearner(first.gvm, first.glc, first.t_s, num_learners=E,
+                               gvm_epsilon=torch.cat([x.gvm_epsilon for x in learners]).tolist(),
+                               train_gvm=first.train_gvm, train_glc=first.train_glc,
+                               compile=bool(first.compiled) if compile is None else compile,
+                               glc_loss=type(first.glc_loss), **first.settings)
+        with torch.no_grad():
+            for net in NETS:
+                out.weights[net].copy_(torch.cat([x.weights[net] for x in learners]))
+                opt = StackedAdam(out.weights[net], first.optimizers[net].lr)
+                for k in ROW_STATE:
+                    opt.state[k].copy_(torch.cat([x.optimizers[net].state[k] for x in learners]))
+                out.optimizers[net] = opt
+        out.num_updates = first.num_updates
+        out.num_gvm_steps = torch.cat([x.num_gvm_steps for x in learners])
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def signature(self) -> dict[str, Any]:
