@@ -1079,9 +1079,16 @@ def write_report(folder: str | os.PathLike, *, out: str | os.PathLike | None = N
     n_failed = sum(r["status"] == "failed" for r in records if r["used"])
     n_incomplete = sum(1 for r in records if r["used"] and r["status"] not in ("ok", "failed"))
     n_super = sum(not r["used"] for r in records)
+    per_cell: dict[tuple, int] = {}
+    for r in records:
+        if r["used"]:
+            per_cell[cell_key(r)] = per_cell.get(cell_key(r), 0) + 1
+    max_seeds = max(per_cell.values(), default=1)
     lines = [
         "# Evaluation report", "",
-        f"Runs under `{root}` ({_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}): {len(records) - n_super} cells, "
+        f"Runs under `{root}` ({_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}): {len(records) - n_super} runs "
+        f"of {len({cell_key(r) for r in records if r['used']})} cells"
+        + (f" (GLC cells over up to {max_seeds} controller seeds: median [range])" if max_seeds > 1 else "") + ", "
         f"{n_ok} laps completed, {n_incomplete} not completed (off track / non-finite / max steps), "
         f"{n_failed} failed jobs" + (f", {n_super} older duplicates superseded" if n_super else "") + ".",
         "Paper: Samiuddin, Boulet, Wu, Tables II-VI (CARLA). Ours: this project's simulator; see "
