@@ -720,6 +720,90 @@ def summary_lines(tables: Sequence[Table]) -> list[str]:
     return lines
 
 
+# ------------------------------------------------------------------------------------ goals
+
+#: issue 14's goals for the GLC against the paper's MPC, per plant: (metric, segment, at least this
+#: many of the six tracks with GLC <= MPC, in each of none / D1 / D2); judged on the cells' values
+#: (medians over seeds)
+GOALS: dict[str, tuple[tuple[str, int], ...]] = {
+    "dynamic": (("mle_m", 5), ("rmse_m", 6), ("max_steer_rate_rad_s", 5)),
+    "commonroad_mb": (("mle_m", 4),),
+}
+#: the other cars: every lap completed and MLE within this factor of the Tesla's, per track
+CAR_MLE_FACTOR = 1.5
+
+
+def goal_lines(tables: Sequence[Table]) -> list[str]:
+    """Met or not, per goal of ``GOALS`` (GLC at most the paper's MPC on enough of the six tracks,
+    with the tracks where it is not) and the cars' goal (``CAR_MLE_FACTOR``); [] without GLC runs."""
+    lines: list[str] = []
+    for plant in dict.fromkeys(t.plant for t in tables):
+        goals = GOALS.get(plant)
+        if not goals:
+            continue
+        out = []
+        for metric, need in goals:
+            for pert in PERTURBATIONS:
+                key = "table3" if metric == "max_steer_rate_rad_s" else ("table2" if pert == "none" else "table5")
+                table = _find(tables, key, plant)
+                if table is None:
+                    continue
+                block = next((b for b in table.blocks if b.columns and b.columns[0].metric == metric), None)
+                if block is None:
+                    continue
+                idx = _col_index(block, metric=metric, segment="overall", perturb=pert)
+                if not {"glc", "mpc"} <= set(idx):
+                    continue
+                ok_n, misses, ran = 0, [], 0
+                for track in TRACKS:
+                    g, m = block.cells[(track, idx["glc"])], block.cells[(track, idx["mpc"])]
+                    if g.status == "missing" or m.status == "missing":
+                        continue
+                    ran += 1
+                    if g.status == "ok" and m.status == "ok" and g.ours is not None and m.ours is not None \
+                            and g.ours <= m.ours:
+                        ok_n += 1
+                    else:
+                        misses.append(f"{label(track)} {fmt(g.ours) if g.status == 'ok' else g.status} vs "
+                                      f"{fmt(m.ours) if m.status == 'ok' else m.status}")
+                if ran == 0:
+                    continue
+                verdict = "met" if ok_n >= need and ran == len(TRACKS) else "**not met**"
+                seeds = max((block.cells[(t, idx["glc"])].seeds for t in TRACKS), default=1)
+                out.append(f"- {label(metric)}, {pert}: GLC <= MPC on {ok_n} of {ran} (goal: {need} of 6): {verdict}"
+                           + (f" (medians over {seeds} seeds)" if seeds > 1 else "")
+                           + (f"; not on: {'; '.join(misses)}" if misses else "") + ".")
+        lost = [(t.key, b.title, tr) for t in tables if t.plant == plant and t.key in ("table2", "table5")
+                for b in t.blocks[:1] for tr in TRACKS for j, c in enumerate(b.columns)
+                if c.controller == "glc" and b.cells[(tr, j)].status not in ("ok", "missing", "n/a")]
+        t6 = _find(tables, "table6", plant)
+        if t6 is not None:
+            block = t6.blocks[0]
+            idx = {c.vehicle: j for j, c in enumerate(block.columns)}
+            for v in VEHICLES:
+                if v == BASE_VEHICLE or v not in idx:
+                    continue
+                bad = []
+                ran = 0
+                for track in TRACKS:
+                    c, base = block.cells[(track, idx[v])], block.cells[(track, idx[BASE_VEHICLE])]
+                    if c.status == "missing":
+                        continue
+                    ran += 1
+                    if c.status != "ok":
+                        bad.append(f"{label(track)} {c.status}")
+                    elif base.status == "ok" and c.ours is not None and base.ours and c.ours > CAR_MLE_FACTOR * base.ours:
+                        bad.append(f"{label(track)} {c.ours / base.ours:.2f}x")
+                if ran:
+                    out.append(f"- {label(v)}: every lap and MLE within {CAR_MLE_FACTOR}x of the Tesla's on "
+                               f"{ran - len(bad)} of {ran}: {'met' if not bad and ran == len(TRACKS) else '**not met**'}"
+                               + (f" (not on: {'; '.join(bad)})" if bad else "") + ".")
+        if out:
+            lines += [f"**Plant `{plant}`** (against the paper's MPC; no lap lost: "
+                      f"{'met' if not lost else '**not met**, ' + str(len(lost)) + ' GLC laps lost'})", "", *out, ""]
+    return lines
+
+
 # --------------------------------------------------------------------------------- run index
 
 INDEX_COLUMNS = ("job_dir", "plant", "track", "perturb", "vehicle", "controller", "controller_seed", "status",
@@ -1103,6 +1187,9 @@ def write_report(folder: str | os.PathLike, *, out: str | os.PathLike | None = N
                   f"{r.get('error') or 'no results.json and no failure.json (the process died)'}" for r in failed]
     lines += ["", "## Summary", ""]
     lines += summary_lines(tables) if tables else ["No run of a paper table was found.", ""]
+    goals = goal_lines(tables)
+    if goals:
+        lines += ["## The GLC's goals (issue 14)", "", *goals]
     lines += ["## Tables", "",
               "Cells: ours (paper). `missing`: no job for the cell; `failed`: the job left no results.json; "
               "`off_track`, `non_finite`, `max_steps`, `interrupted`: the lap was not completed (its partial "

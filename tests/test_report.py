@@ -319,3 +319,22 @@ def test_glc_cells_over_seeds_are_medians_with_their_range_and_worst_seed(tmp_pa
     assert sorted(r["controller_seed"] for r in glc_rows) == ["0", "0", "1", "1", "2", "2"]
     assert all(r["used"] == "yes" and "II" in r["tables"] for r in glc_rows)  # every seed feeds its cell
     assert (root / "figures" / "errors_dynamic_none_montreal.png").is_file()
+
+
+def test_goal_lines_judge_the_glc_against_the_papers_mpc(tmp_path):
+    """Issue 14's goals on `dynamic`: GLC <= MPC on enough of the six tracks per metric and
+    perturbation; a goal with a missing track or too few wins is not met, naming the tracks."""
+    from glc_torchrl.report import TRACKS as SIX
+
+    root = tmp_path / "sweep"
+    for num, track in enumerate(SIX):
+        glc = 0.05 if track != "kyalami" else 0.09  # loses on Kyalami only
+        _job(root, 2 * num, track, "none", "glc", results=_results(track, "none", "glc", glc))
+        _job(root, 2 * num + 1, track, "none", "mpc", results=_results(track, "none", "mpc", 0.06))
+    md = write_report(root, figures=False).read_text()
+    goals = md.split("## The GLC's goals (issue 14)")[1].split("## Tables")[0]
+    assert "no lap lost: met" in goals
+    assert "- MLE (m), none: GLC <= MPC on 5 of 6 (goal: 5 of 6): met; not on: Kyalami 0.0900 vs 0.0600." in goals
+    assert "- RMSE (m), none: GLC <= MPC on 5 of 6 (goal: 6 of 6): **not met**" in goals
+    assert "- max steer rate (rad/s), none: GLC <= MPC on 6 of 6 (goal: 5 of 6): met." in goals
+    assert "D1" not in goals  # no D1 runs: no verdict

@@ -374,3 +374,29 @@ def test_procedural_names_are_the_generated_circuits():
     np.testing.assert_allclose(a.xy_m.numpy(), b.xy_m.numpy(), rtol=0, atol=1e-9)
     with pytest.raises(TrackError, match="procedural_<seed>"):
         load_track("procedural_x")
+
+
+@pytest.mark.parametrize("seed", [0, 3, 7])
+def test_f1_procedural_circuits_hold_f1_sequences_and_are_valid(seed):
+    """procedural_f1_<seed>: hairpins, chicanes, esses and sweepers in every draw; a closed lap that
+    keeps its distance from itself, radius >= 15 m, 3-6.5 km; the same seed the same circuit."""
+    from glc_torchrl.tracks import generate_f1_track
+    from glc_torchrl.tracks.procedural import min_clearance_m
+
+    tr = generate_f1_track(seed, ds_m=2.0)
+    kinds = [m["kind"] for m in tr.meta["motifs"]]
+    assert {"hairpin", "chicane", "esses", "sweeper"} <= set(kinds)
+    turns = [a["turn_rad"] for m in tr.meta["motifs"] for a in m["arcs"]]
+    assert abs(abs(sum(turns)) - 2 * np.pi) < 1e-6  # one full lap of heading
+    for m in tr.meta["motifs"]:
+        if m["kind"] == "hairpin":
+            assert np.degrees(abs(m["arcs"][0]["turn_rad"])) >= 150.0 - 1e-6
+        if m["kind"] == "chicane":
+            a, b = m["arcs"]
+            assert a["turn_rad"] == pytest.approx(-b["turn_rad"], rel=1e-12)
+    assert 1.0 / float(tr.curvature_1_m.abs().max()) >= 15.0
+    assert min_clearance_m(tr.xy_m.numpy(), tr.ds_m) >= 30.0
+    assert 3000.0 <= tr.length_m <= 6500.0
+    again = load_track(f"procedural_f1_{seed}", ds_m=2.0)
+    assert again.name == f"procedural_f1_{seed}"
+    np.testing.assert_allclose(again.xy_m.numpy(), tr.xy_m.numpy(), rtol=0, atol=1e-9)

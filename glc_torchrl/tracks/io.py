@@ -26,8 +26,9 @@ from .download import OFFICIAL_LENGTH_M, TRACK_NAMES
 from .smoothing import smooth_closed_polyline
 from .track import Track, TrackError
 
-#: ``procedural_<seed>``: the seeded procedural circuit of that seed (``generate_procedural_track``)
-PROCEDURAL_NAME = re.compile(r"procedural_(\d+)")
+#: ``procedural_<seed>``: the seeded procedural circuit of that seed (``generate_procedural_track``);
+#: ``procedural_f1_<seed>``: one of F1 corner sequences (``generate_f1_track``)
+PROCEDURAL_NAME = re.compile(r"procedural_(f1_)?(\d+)")
 
 __all__ = ["load_track", "read_geojson", "read_tumftm_csv", "lonlat_to_local_xy", "closure_tol_m"]
 
@@ -230,9 +231,9 @@ def load_track(
     base_url: str | None = None,
     verify: bool = True,
 ) -> Track:
-    """Load one of `TRACK_NAMES`, a procedural circuit ``procedural_<seed>`` (generated; the tuning
-    circuits, ``generate_procedural_track``) or a track file (.geojson/.json, .csv, .xodr) as a smooth
-    `Track`.
+    """Load one of `TRACK_NAMES`, a procedural circuit ``procedural_<seed>`` or
+    ``procedural_f1_<seed>`` (generated; the tuning circuits: ``generate_procedural_track``,
+    ``generate_f1_track``) or a track file (.geojson/.json, .csv, .xodr) as a smooth `Track`.
 
     For a name, `source="auto"` takes the TUMFTM centre line (smoothed, with measured widths) where
     it exists in the current layout (montreal, sao_paulo, barcelona), else the GeoJSON one
@@ -246,10 +247,12 @@ def load_track(
         raise TrackError(f"unknown source {source!r}; use 'auto', 'tumftm' or 'geojson'")
     text = os.fspath(spec)
     proc = PROCEDURAL_NAME.fullmatch(text)
-    if proc:  # tuning circuits: generated, never a file (glc_torchrl.tracks.procedural)
+    if proc:  # tuning circuits: generated, never a file (glc_torchrl.tracks.procedural, procedural_f1)
         from .procedural import generate_procedural_track
+        from .procedural_f1 import generate_f1_track
 
-        return generate_procedural_track(int(proc.group(1)), ds_m=ds_m, width_m=default_width_m)
+        make = generate_f1_track if proc.group(1) else generate_procedural_track
+        return make(int(proc.group(2)), ds_m=ds_m, width_m=default_width_m)
     if text in TRACK_NAMES:
         if source == "auto":
             current = (text, "tumftm") in download.REGISTRY and text not in TUMFTM_OUTDATED_LAYOUTS
@@ -264,8 +267,8 @@ def load_track(
     path = Path(text).expanduser()
     looks_like_path = path.suffix != "" or os.sep in text or (os.altsep and os.altsep in text)
     if not looks_like_path:
-        raise TrackError(f"unknown track {text!r}; valid names: {', '.join(TRACK_NAMES)}, procedural_<seed> "
-                         "(a generated circuit), or a path to a .geojson/.csv/.xodr file")
+        raise TrackError(f"unknown track {text!r}; valid names: {', '.join(TRACK_NAMES)}, procedural_<seed> or "
+                         "procedural_f1_<seed> (generated circuits), or a path to a .geojson/.csv/.xodr file")
     if path.is_dir():
         raise TrackError(f"track file {path} is a folder; give a .geojson, .csv or .xodr file in it")
     if not path.is_file():

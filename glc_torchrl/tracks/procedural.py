@@ -30,7 +30,7 @@ import numpy as np
 from .smoothing import smooth_closed_polyline
 from .track import Track, TrackError
 
-__all__ = ["generate_procedural_track", "min_clearance_m"]
+__all__ = ["generate_procedural_track", "min_clearance_m", "drivable"]
 
 CORNER_R_MIN_M = 16.0  # design radius; smoothing shrinks tight arcs a little, bound checked at 15 m
 CORNER_R_MAX_M = 300.0
@@ -179,9 +179,13 @@ def generate_procedural_track(
                 "clockwise": clockwise,
             },
         )
-        if 1.0 / float(track.curvature_1_m.abs().max()) < PROC_R_MIN_M:
-            continue
-        if min_clearance_m(track.xy_m.numpy(), track.ds_m) < CLEARANCE_M:
-            continue
-        return track
+        if drivable(track):
+            return track
     raise TrackError(f"procedural track: no valid circuit for seed {seed} in {max_attempts} attempts")
+
+
+def drivable(track: Track) -> bool:
+    """A generated circuit is kept when its smoothed radius is at least PROC_R_MIN_M and it keeps
+    CLEARANCE_M from itself (no self-intersection, unambiguous Frenet projection)."""
+    return (1.0 / float(track.curvature_1_m.abs().max()) >= PROC_R_MIN_M
+            and min_clearance_m(track.xy_m.numpy(), track.ds_m) >= CLEARANCE_M)

@@ -1,0 +1,209 @@
+"""Seeded procedural circuits built from F1 corner sequences: the tuning circuits of issue 14.
+
+``procedural.py``'s circuits are a polygon with a fillet at each vertex and at least 100 m of
+straight between corners: no chicane, no esses, no hairpin sharper than 150 degrees. The six scored
+F1 tracks are made of exactly such sequences, so settings chosen on those circuits do not meet them
+before they are scored. Here a lap is a sequence of *motifs*, each a fixed list of arcs and short
+links, drawn with one ``numpy.random.Generator(PCG64(seed))``:
+
+- ``hairpin``: one arc of 150-180 deg, radius 16-25 m;
+- ``chicane``: two opposite arcs of 25-50 deg, radius 20-45 m, 10-30 m apart (net heading 0);
+- ``esses``: 3-4 alternating arcs of 30-70 deg, radius 40-120 m, 0-25 m apart;
+- ``sweeper``: one arc of 30-100 deg, radius 150-300 m;
+- ``corner``: one arc of 45-120 deg, radius 30-100 m.
+
+Every draw holds at least one hairpin, one chicane, one esses and one sweeper, 8-12 motifs in a
+random order. Their arcs are then made to turn through one full lap: the turns of the hairpins,
+sweepers and corners are scaled within their ranges so that all the turns sum to +-2 pi.
+
+Between consecutive motifs runs a straight whose length is free. Given the arcs, the end point of
+the lap is linear in those lengths, so the lengths that close the lap are a bounded least-squares
+problem (``scipy.optimize.lsq_linear``): at least 40 m each, at most 900 m, near a drawn target,
+closing to 5 cm.
+The path (0.5 m steps) is smoothed like the real circuits (``smoothing.py``, sigma 3 m). A draw is
+rejected and redrawn when:
+- the lap does not close;
+- the smoothed radius falls below 15 m;
+- the lap is outside 3000-6500 m;
+- the circuit comes within 30 m of itself between points more than 200 m apart.
+
+``Track.meta`` lists the motifs with their arcs. The lap starts in the middle of the longest
+straight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .procedural import SMOOTH_SIGMA_M, drivable
+from .smoothing import smooth_closed_polyline
+from .track import Track, TrackError
+
+__all__ = ["generate_f1_track", "MOTIFS"]
+
+#: motif -> (turn range deg, radius range m) of its arcs (module doc)
+MOTIFS = {
+    "hairpin": ((150.0, 180.0), (16.0, 25.0)),
+    "chicane": ((25.0, 50.0), (20.0, 45.0)),
+    "esses": ((30.0, 70.0), (40.0, 120.0)),
+    "sweeper": ((30.0, 100.0), (150.0, 300.0)),
+    "corner": ((45.0, 120.0), (30.0, 100.0)),
+}
+REQUIRED = ("hairpin", "chicane", "esses", "sweeper")
+#: motifs whose turn is scaled to close the heading (within their range)
+_ADJUSTABLE = ("hairpin", "sweeper", "corner")
+STRAIGHT_RANGE_M = (40.0, 900.0)
+LENGTH_RANGE_M = (3000.0, 6500.0)
+MAX_ATTEMPTS = 400
+#: the gap left between the lap's end and start (the smoothing closes it)
+CLOSURE_TOL_M = 0.05
+_STEP_M = 0.5
+
+
+def _draw_motifs(rng: np.random.Generator, direction: int) -> list[dict]:
+    """8-12 motifs (each its arcs as (signed turn rad, radius m, link m after it)) in random order."""
+    n = int(rng.integers(8, 13))
+    kinds = list(REQUIRED) + list(rng.choice(["corner", "corner", "corner", "sweeper", "chicane", "esses"],
+                                             size=n - len(REQUIRED)))
+    rng.shuffle(kinds)
+    motifs = []
+    for kind in kinds:
+        (t_lo, t_hi), (r_lo, r_hi) = MOTIFS[kind]
+        # most corners turn with the lap; some against it (S-bends)
+        sign = direction if (kind == "hairpin" or rng.random() < 0.75) else -direction
+        if kind == "chicane":
+            turn, r, gap = math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), rng.uniform(10.0, 30.0)
+            arcs = [(sign * turn, r, gap), (-sign * turn, r, 0.0)]
+        elif kind == "esses":
+            k = int(rng.integers(3, 5))
+            arcs = [((sign if i % 2 == 0 else -sign) * math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi),
+                     rng.uniform(0.0, 25.0) if i < k - 1 else 0.0) for i in range(k)]
+        else:
+            arcs = [(sign * math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), 0.0)]
+        motifs.append({"kind": str(kind), "arcs": arcs})
+    return motifs
+
+
+def _close_heading(motifs: list[dict], direction: int, rng: np.random.Generator) -> bool:
+    """Make all turns sum to 2 pi * direction by changing the adjustable arcs (hairpins, sweepers,
+    corners): flip the sign of a random one while the target is out of their reach, then move their
+    turns as little as possible within their ranges (bounded least squares). False if impossible."""
+    from scipy.optimize import lsq_linear
+
+    adj = [(m, i) for m in motifs if m["kind"] in _ADJUSTABLE for i in range(len(m["arcs"]))]
+    fixed = sum(t for m in motifs if m["kind"] not in _ADJUSTABLE for t, _, _ in m["arcs"])
+    need = 2.0 * math.pi * direction - fixed
+    lo = np.array([math.radians(MOTIFS[m["kind"]][0][0]) for m, _ in adj])
+    hi = np.array([math.radians(MOTIFS[m["kind"]][0][1]) for m, _ in adj])
+    sign = np.array([1.0 if m["arcs"][i][0] > 0 else -1.0 for m, i in adj])
+    for _ in range(2 * len(adj)):
+        reach = (np.where(sign > 0, lo, -hi).sum(), np.where(sign > 0, hi, -lo).sum())
+        if reach[0] <= need <= reach[1]:
+            break
+        wrong = np.flatnonzero(sign < 0) if need > reach[1] else np.flatnonzero(sign > 0)
+        if wrong.size == 0:
+            return False
+        sign[rng.choice(wrong)] *= -1.0
+    else:
+        return False
+    drawn = np.array([abs(m["arcs"][i][0]) for m, i in adj])
+    w = 1e3  # the sum is a constraint; the drawn turns only a preference
+    M = np.vstack([w * sign[None, :], np.eye(len(adj))])
+    b = np.concatenate([[w * need], drawn])
+    mag = lsq_linear(M, b, bounds=(lo, hi)).x
+    if abs(float(sign @ mag) - need) > 1e-6:
+        return False
+    for (m, i), sg, mg in zip(adj, sign, mag):
+        _, r, gap = m["arcs"][i]
+        m["arcs"][i] = (float(sg * mg), r, gap)
+    return True
+
+
+def _arc(p: np.ndarray, h: float, turn: float, r: float) -> tuple[list[np.ndarray], np.ndarray, float]:
+    """Points of an arc from ``p`` at heading ``h``; its end point and heading."""
+    n = max(2, int(math.ceil(r * abs(turn) / _STEP_M)))
+    sign = 1.0 if turn > 0 else -1.0
+    centre = p + r * sign * np.array([-math.sin(h), math.cos(h)])
+    phi = h + turn * np.arange(n + 1) / n
+    pts = centre + r * sign * np.stack([np.sin(phi), -np.cos(phi)], 1)
+    return list(pts[:-1]), pts[-1], h + turn
+
+
+def _trace(motifs: list[dict], straights: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """The lap's points: motif i, then straight i; returns the points and where the straights start."""
+    p, h = np.zeros(2), 0.0
+    pts: list[np.ndarray] = []
+    starts = []
+    for m, L in zip(motifs, straights):
+        for turn, r, gap in m["arcs"]:
+            seg, p, h = _arc(p, h, turn, r)
+            pts += seg
+            if gap > 0:
+                u = np.array([math.cos(h), math.sin(h)])
+                n = max(1, int(math.ceil(gap / _STEP_M)))
+                pts += list(p + u * (gap * np.arange(n) / n)[:, None])
+                p = p + u * gap
+        u = np.array([math.cos(h), math.sin(h)])
+        n = max(1, int(math.ceil(L / _STEP_M)))
+        starts.append(len(pts))
+        pts += list(p + u * (L * np.arange(n) / n)[:, None])
+        p = p + u * L
+    return np.array(pts), starts, p
+
+
+def _straights_that_close(motifs: list[dict], target: np.ndarray) -> np.ndarray | None:
+    """Straight lengths (bounded, near ``target``) after which the lap ends where it began."""
+    from scipy.optimize import lsq_linear
+
+    zero = np.zeros(len(motifs))
+    _, _, c = _trace(motifs, zero)  # the arcs' own displacement
+    heads, h = [], 0.0
+    for m in motifs:
+        h += sum(t for t, _, _ in m["arcs"])
+        heads.append(h)
+    A = np.stack([np.cos(heads), np.sin(heads)])  # [2, n]: end point per metre of each straight
+    W = 1e4  # closure is the constraint, the target lengths only a preference
+    M = np.vstack([W * A, np.eye(len(motifs))])
+    b = np.concatenate([-W * c, target])
+    L = lsq_linear(M, b, bounds=STRAIGHT_RANGE_M).x
+    if np.linalg.norm(A @ L + c) > CLOSURE_TOL_M:
+        return None
+    return L
+
+
+def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
+                      max_attempts: int = MAX_ATTEMPTS) -> Track:
+    """A closed circuit of F1 corner sequences (module doc), identical for identical arguments."""
+    rng = np.random.default_rng(np.random.PCG64(int(seed)))
+    for attempt in range(max_attempts):
+        direction = 1 if rng.random() < 0.5 else -1
+        motifs = _draw_motifs(rng, direction)
+        target = rng.uniform(80.0, 500.0, len(motifs))
+        target[int(rng.integers(len(motifs)))] = rng.uniform(600.0, 900.0)  # a start / finish straight
+        if not _close_heading(motifs, direction, rng):
+            continue
+        L = _straights_that_close(motifs, target)
+        if L is None:
+            continue
+        path, starts, _ = _trace(motifs, L)
+        j = int(np.argmax(L))
+        mid = starts[j] + int(L[j] / _STEP_M) // 2  # start in the middle of the longest straight
+        path = np.vstack([path[mid:], path[:mid]])
+        length = float(np.linalg.norm(np.diff(np.vstack([path, path[:1]]), axis=0), axis=1).sum())
+        if not (LENGTH_RANGE_M[0] <= length <= LENGTH_RANGE_M[1]):
+            continue
+        try:  # a lap that crosses itself has no consistent heading: the smoothing refuses it
+            track = smooth_closed_polyline(
+                path, name=f"procedural_f1_{seed}", source="procedural_f1", ds_m=ds_m, default_width_m=width_m,
+                sigma_m=SMOOTH_SIGMA_M,
+                meta={"seed": int(seed), "attempt": attempt, "clockwise": direction < 0,
+                      "motifs": [{"kind": m["kind"], "arcs": [{"turn_rad": t, "radius_m": r, "link_m": g}
+                                                              for t, r, g in m["arcs"]]} for m in motifs],
+                      "straight_lengths_m": L.tolist()})
+        except (TrackError, ValueError):
+            continue
+        if drivable(track):
+            return track
+    raise TrackError(f"procedural_f1 track: no valid circuit for seed {seed} in {max_attempts} attempts")
