@@ -478,8 +478,9 @@ def fmt(v: float | None, decimals: int = 4) -> str:
     return "–" if v is None else f"{v:.{decimals}f}"
 
 
-def cell_text(cell: Cell, decimals: int = 4, markdown: bool = True) -> str:
-    """"ours (paper)"; a run that did not produce a number shows its status instead of ours."""
+def cell_text(cell: Cell, decimals: int = 4, markdown: bool = True, paper: bool = True) -> str:
+    """"ours (paper)" (``paper=False``, a table beyond the paper's: ours alone); a run that did
+    not produce a number shows its status instead of ours."""
     b = "**" if markdown else ""
     if cell.status == "ok":
         ours = fmt(cell.ours, decimals)
@@ -489,9 +490,11 @@ def cell_text(cell: Cell, decimals: int = 4, markdown: bool = True) -> str:
     if cell.seeds > 1:  # median [range], seeds (and laps lost)
         rng = f"{fmt(cell.ours_min, decimals)}-{fmt(cell.ours_max, decimals)}" if cell.ours_min is not None else "-"
         ours += f" [{rng}, {cell.seeds} seeds" + (f", {cell.seeds_lost} lost" if cell.seeds_lost else "") + "]"
-    paper = fmt(cell.paper, decimals)
-    paper = f"{b}{paper}{b}" if cell.paper_mark and cell.paper is not None else paper
-    return f"{ours} ({paper})"
+    if not paper:
+        return ours
+    p = fmt(cell.paper, decimals)
+    p = f"{b}{p}{b}" if cell.paper_mark and cell.paper is not None else p
+    return f"{ours} ({p})"
 
 
 def table_markdown(table: Table) -> list[str]:
@@ -499,7 +502,7 @@ def table_markdown(table: Table) -> list[str]:
                  "worst": "bold = worst (highest) of its group, ours and the paper's marked separately",
                  "": ""}[table.mark]
     lines = [f"### {table.name}: {table.title} — plant `{table.plant}`", ""]
-    legend = "Each cell: ours (paper)."
+    legend = "Each cell: ours (paper)." if table.paper_table else "Each cell: ours (no paper column: not in the paper)."
     if mark_word:
         legend += f" {mark_word[0].upper()}{mark_word[1:]}."
     if table.note:
@@ -509,7 +512,8 @@ def table_markdown(table: Table) -> list[str]:
         lines.append(f"| {block.title} | " + " | ".join(c.header for c in block.columns) + " |")
         lines.append("|---|" + "---|" * len(block.columns))
         for track in block.rows:
-            cells = [cell_text(block.cells[(track, j)], table.decimals) for j in range(len(block.columns))]
+            cells = [cell_text(block.cells[(track, j)], table.decimals, paper=bool(table.paper_table))
+                     for j in range(len(block.columns))]
             lines.append(f"| {label(track)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines

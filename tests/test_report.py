@@ -270,9 +270,9 @@ def test_offset_free_mpc_gets_its_own_table_beside_the_papers_mpc(sweep):
     md = (write_report(sweep, figures=True)).read_text()
     row = _row(md, "Table VII", "MLE (m)", "Montreal")
     # none: GLC 0.03, MPC 0.05, offset-free 0.02 (best); D1 / D2 cells missing
-    assert "| Montreal | 0.0300 (–) | 0.0500 (–) | **0.0200** (–) |" in row
-    assert "0.0450 (–)" in _row(md, "Table VII", "MLE (m)", "Kyalami")
-    assert "**0.0400** (–)" in _row(md, "Table VII", "MLE (m)", "Kyalami")  # MPC best there
+    assert "| Montreal | 0.0300 | 0.0500 | **0.0200** |" in row
+    assert "| 0.0450 |" in _row(md, "Table VII", "MLE (m)", "Kyalami")
+    assert "| **0.0400** |" in _row(md, "Table VII", "MLE (m)", "Kyalami")  # MPC best there
     summary = md.split("## Summary")[1].split("## Tables")[0]
     assert "Offset-free MPC against the paper's MPC" in summary and "none: MLE lower on 1 of 2" in summary
     assert (sweep / "offset_free.csv").is_file()
