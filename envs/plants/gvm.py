@@ -50,18 +50,21 @@ class GVMPlant(Plant):
         steer = action[:, 0].clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
         throttle, brake = action[:, 1].clamp(0.0, 1.0), action[:, 2].clamp(0.0, 1.0)
         with torch.no_grad():
-            x, ea = gvm_inputs_from_td(observation, steer, throttle, dt_s, dtype=torch.float32)
             if isinstance(self.gvm, (list, tuple)):
                 if len(self.gvm) != state.shape[0]:
                     raise ValueError(f"gvm plant: {len(self.gvm)} GVMs for {state.shape[0]} rows")
-                # each row's own GVM; a GVM's rows are independent, so row e of its batch output is
-                # what it predicts for row e alone
-                X_hat = torch.stack([g(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)[0][e]
-                                     for e, g in enumerate(self.gvm)])
+                X_hat = torch.cat([self._predict(g, observation[e:e + 1], state[e:e + 1], steer[e:e + 1],
+                                                 throttle[e:e + 1], brake[e:e + 1], params[e:e + 1], dt_s)
+                                   for e, g in enumerate(self.gvm)])  # each row on its own GVM
             else:
-                X_hat, _ = self.gvm(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)
+                X_hat = self._predict(self.gvm, observation, state, steer, throttle, brake, params, dt_s)
         yaw_rate = (X_hat[:, 2] - state[:, 2]) / dt_s
         return torch.cat([X_hat, yaw_rate.unsqueeze(-1), steer.unsqueeze(-1)], dim=-1)
+
+    @staticmethod
+    def _predict(gvm, observation, state, steer, throttle, brake, params, dt_s):
+        x, ea = gvm_inputs_from_td(observation, steer, throttle, dt_s, dtype=torch.float32)
+        return gvm(x, ea, state[:, :4], steer, throttle, brake, params, dt_s)[0]
 
     def observe(self, state, params):
         return {"x_m": state[:, 0], "y_m": state[:, 1], "heading_rad": state[:, 2], "speed_m_s": state[:, 3],

@@ -306,13 +306,7 @@ class OnlineGLCLearner:
 
     def replicated(self, num_learners: int, compile: bool | None = None) -> "OnlineGLCLearner":
         """A learner of ``num_learners`` copies of learner 0: its weights, optimiser state and settings."""
-        new = OnlineGLCLearner(self.gvm, self.glc, self.t_s, num_learners=num_learners,
-                               gvm_epsilon=float(self.gvm_epsilon[0]), train_gvm=self.train_gvm,
-                               train_glc=self.train_glc, compile=bool(self.compiled) if compile is None else compile,
-                               glc_loss=type(self.glc_loss), **self.settings)
-        for net in NETS:
-            new.optimizers[net] = self.optimizers[net].repeated(num_learners, new.weights[net])
-        return new
+        return self.rows([0] * int(num_learners), compile)
 
     def rows(self, index: Sequence[int], compile: bool | None = None) -> "OnlineGLCLearner":
         """A learner of the learners ``index`` of this one (in that order; repeats allowed): their
@@ -321,17 +315,7 @@ class OnlineGLCLearner:
         index = [int(e) for e in index]
         if not index or min(index) < 0 or max(index) >= self.E:
             raise ValueError(f"rows: indices must be in [0, {self.E}), got {index}")
-        new = OnlineGLCLearner(self.gvm, self.glc, self.t_s, num_learners=len(index),
-                               gvm_epsilon=self.gvm_epsilon[index].tolist(), train_gvm=self.train_gvm,
-                               train_glc=self.train_glc, compile=bool(self.compiled) if compile is None else compile,
-                               glc_loss=type(self.glc_loss), **self.settings)
-        with torch.no_grad():
-            for net in NETS:
-                new.weights[net].copy_(self.weights[net][index])
-                new.optimizers[net] = self.optimizers[net].rows(index, new.weights[net])
-        new.num_updates = self.num_updates
-        new.num_gvm_steps = self.num_gvm_steps[index].clone()
-        return new
+        return self._stacked([self], lambda t: t[index], compile)
 
     @classmethod
     def concat(cls, learners: Sequence["OnlineGLCLearner"], compile: bool | None = None) -> "OnlineGLCLearner":
@@ -342,22 +326,30 @@ class OnlineGLCLearner:
             if other.signature() != first.signature() or other.settings != first.settings \
                     or type(other.glc_loss) is not type(first.glc_loss):
                 raise ValueError("concat: the learners differ in architecture or settings")
-        E = sum(x.E for x in learners)
-        out = OnlineGLCLearner(first.gvm, first.glc, first.t_s, num_learners=E,
-                               gvm_epsilon=torch.cat([x.gvm_epsilon for x in learners]).tolist(),
-                               train_gvm=first.train_gvm, train_glc=first.train_glc,
-                               compile=bool(first.compiled) if compile is None else compile,
-                               glc_loss=type(first.glc_loss), **first.settings)
+        return first._stacked(list(learners), torch.cat, compile)
+
+    def _stacked(self, learners: Sequence["OnlineGLCLearner"], pick: Callable, compile: bool | None
+                 ) -> "OnlineGLCLearner":
+        """A learner with this one's settings whose per-learner tensors (weights, Adam state, gates,
+        counts) are ``pick`` of the learners' (a row selection of one, or a concatenation)."""
+        def of(get):
+            return pick(get(learners[0])) if len(learners) == 1 else pick([get(x) for x in learners])
+
+        eps = of(lambda x: x.gvm_epsilon)
+        new = OnlineGLCLearner(self.gvm, self.glc, self.t_s, num_learners=int(eps.shape[0]),
+                               gvm_epsilon=eps.tolist(), train_gvm=self.train_gvm, train_glc=self.train_glc,
+                               compile=bool(self.compiled) if compile is None else compile,
+                               glc_loss=type(self.glc_loss), **self.settings)
         with torch.no_grad():
             for net in NETS:
-                out.weights[net].copy_(torch.cat([x.weights[net] for x in learners]))
-                opt = StackedAdam(out.weights[net], first.optimizers[net].lr)
+                new.weights[net].copy_(of(lambda x: x.weights[net]))
+                opt = StackedAdam(new.weights[net], self.optimizers[net].lr)
                 for k in ROW_STATE:
-                    opt.state[k].copy_(torch.cat([x.optimizers[net].state[k] for x in learners]))
-                out.optimizers[net] = opt
-        out.num_updates = first.num_updates
-        out.num_gvm_steps = torch.cat([x.num_gvm_steps for x in learners])
-        return out
+                    opt.state[k].copy_(of(lambda x: x.optimizers[net].state[k]))
+                new.optimizers[net] = opt
+        new.num_updates = self.num_updates
+        new.num_gvm_steps = of(lambda x: x.num_gvm_steps).clone()
+        return new
 
     # ------------------------------------------------------------------ checkpoints
     def signature(self) -> dict[str, Any]:

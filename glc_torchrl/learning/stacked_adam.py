@@ -67,20 +67,6 @@ class StackedAdam:
         """(exp_avg, exp_avg_sq) [E, P] (copies; zeros for a learner that has not stepped)."""
         return self.state["exp_avg"].clone(), self.state["exp_avg_sq"].clone()
 
-    def repeated(self, num_learners: int, weights: Tensor) -> "StackedAdam":
-        """An optimiser of ``weights`` [num_learners, P] whose every learner has learner 0's state."""
-        new = StackedAdam(weights, self.lr)
-        for k in ROW_STATE:
-            new.state[k].copy_(self.state[k][:1].expand_as(new.state[k]))
-        return new
-
-    def rows(self, index: list[int], weights: Tensor) -> "StackedAdam":
-        """An optimiser of ``weights`` [len(index), P] whose learner i has learner ``index[i]``'s state."""
-        new = StackedAdam(weights, self.lr)
-        for k in ROW_STATE:
-            new.state[k].copy_(self.state[k][list(index)])
-        return new
-
     def state_dict(self) -> dict[str, Any]:
         """``{"lr", "adam"}``, ``adam`` in ``torch.optim.Adam.state_dict``'s layout (row e is parameter
         e; a row that has not stepped has no entry, as in torch.optim)."""
