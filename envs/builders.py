@@ -161,7 +161,8 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
 
 GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
 #: the controller.* fields a GLC variant presets (null = the variant's value)
-VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame")
+VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame",
+                  "steer_rate_limit_rad_s", "horizon_loss")
 
 
 def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
@@ -187,13 +188,15 @@ def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt
         return None
     if spec.lower() != "auto":
         return Path(spec).expanduser()
-    from glc_torchrl.controllers.glc import resolve_variant
+    from glc_torchrl.controllers.glc import LATER_SETTING_DEFAULTS, resolve_variant
 
     c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
     key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "compile", "lr_glc", "lr_gvm", "gvm_epsilon_m",
                                                      "speed", "name", *VARIANT_FIELDS)}
     # the RESOLVED variant settings: a changed preset (GLC_VARIANTS) must not load an old file
-    key["resolved"] = resolve_variant(c["variant"], **{k: c.get(k) for k in VARIANT_FIELDS})
+    resolved = resolve_variant(c["variant"], **{k: c.get(k) for k in VARIANT_FIELDS})
+    key["resolved"] = {k: x for k, x in resolved.items()
+                       if not (k in LATER_SETTING_DEFAULTS and x == LATER_SETTING_DEFAULTS[k])}
     key["params"] = {k: [round(float(x), 12) for x in v.reshape(-1).tolist()]
                      for k, v in sorted(nominal_params[:1].items()) if torch.is_tensor(v) and v.is_floating_point()}
     key["plant"], key["dt_s"] = str(plant_name), float(dt_s)
@@ -253,7 +256,8 @@ def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: f
     net = dict(hidden_dim=cfg.hidden_dim, heads=cfg.heads, num_layers=cfg.num_layers, out_dim=cfg.out_dim)
     kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
-              horizon_steps=int(v["horizon_steps"]))
+              horizon_steps=int(v["horizon_steps"]), steer_rate_limit_rad_s=float(v["steer_rate_limit_rad_s"]),
+              horizon_loss=str(v["horizon_loss"]))
     compile_step = compiler_available() if cfg.compile is None else bool(cfg.compile)
 
     def fresh(seed: int) -> OnlineGLCLearner:  # the initial networks of controller.seed = seed

@@ -34,7 +34,10 @@ fixed (one code path for ``vmap`` and ``torch.compile``) and a NaN never reaches
   way (cos beta < 1). On the stadium test that term drove the GLC into saturation and off the
   track within 2 s; the lateral reading completed the lap (tests/test_glc.py). ``rate_weight`` > 0
   (ours) adds that weight times the SmoothL1 of the command's rate (rad/s) against the previous
-  command. The GVM runs with DETACHED parameters, so the loss's gradient reaches G2O_c and MLP_c
+  command. ``horizon_loss="every_step"`` (ours, with ``desired="lookahead"``): the error is taken at
+  every step j = 1..H of the rollout, to the reference point j L / H v t_s ahead (L =
+  ``lookahead_steps``), and averaged, instead of at step H alone ("end"): the whole previewed
+  path counts, not only where the rollout ends. The GVM runs with DETACHED parameters, so the loss's gradient reaches G2O_c and MLP_c
   only, through the GVM's inputs (its actuator node and the bicycle prior), and never leaves a
   ``.grad`` on a GVM parameter (the paper: the error is backpropagated into G2O_c and MLP_c).
 """
@@ -50,7 +53,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
-from glc_torchrl.models.graphs import DESIRED_MODES, gvm_inputs_from_td, wrap_angle_t
+from glc_torchrl.models.graphs import DESIRED_MODES, desired_from_td, gvm_inputs_from_td, wrap_angle_t
 from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 
 __all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td"]
@@ -206,6 +209,10 @@ class GVMLoss(LossModule):
         }, as_td)
 
 
+#: where along the GLC loss's GVM rollout the error is taken (``GLCLoss(horizon_loss=)``)
+HORIZON_LOSSES = ("end", "every_step")
+
+
 class GLCLoss(LossModule):
     """e_c of Sec. III-B. ``forward(rows) -> {loss_glc, position_error_m, steer_mean_rad, num_valid}``.
 
@@ -214,7 +221,7 @@ class GLCLoss(LossModule):
 
     def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0, error: str = "xy",
                  desired: str = "algorithm1", lookahead_steps: float = 1.0, rate_weight: float = 0.0,
-                 horizon_steps: int = 1):
+                 horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0, horizon_loss: str = "end"):
         super().__init__()
         if error not in GLC_ERRORS:
             raise ValueError(f"GLCLoss: error must be one of {GLC_ERRORS}, got {error!r}")
@@ -224,11 +231,21 @@ class GLCLoss(LossModule):
             raise ValueError(f"GLCLoss: rate_weight must be finite and >= 0, got {rate_weight!r}")
         if int(horizon_steps) < 1:
             raise ValueError(f"GLCLoss: horizon_steps must be >= 1, got {horizon_steps!r}")
+        if not (math.isfinite(steer_rate_limit_rad_s) and steer_rate_limit_rad_s >= 0.0):
+            raise ValueError(f"GLCLoss: steer_rate_limit_rad_s must be finite and >= 0 (0 = off), "
+                             f"got {steer_rate_limit_rad_s!r}")
         self.error = error
         self.desired = desired
         self.lookahead_steps = float(lookahead_steps)
         self.rate_weight = float(rate_weight)
         self.horizon_steps = int(horizon_steps)
+        if horizon_loss not in HORIZON_LOSSES:
+            raise ValueError(f"GLCLoss: horizon_loss must be one of {HORIZON_LOSSES}, got {horizon_loss!r}")
+        if horizon_loss == "every_step" and desired != "lookahead":
+            raise ValueError("GLCLoss: horizon_loss='every_step' needs desired='lookahead' (a reference point per "
+                             f"step of the rollout), got desired={desired!r}")
+        self.horizon_loss = horizon_loss
+        self.steer_rate_limit_rad_s = float(steer_rate_limit_rad_s)
         self.glc = glc
         self.gvm = gvm
         self.t_s = float(t_s)
@@ -261,13 +278,22 @@ class GLCLoss(LossModule):
         X = state_from_td(rows)
         _, throttle, brake = _actions(rows)
         w, n = ok.to(X.dtype), ok.sum()
-        delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)
+        delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps,
+                                            self.steer_rate_limit_rad_s)
         delta = delta32.to(X.dtype)
         x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
-        X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, self.horizon_steps)
-        e = self.position_error(desired, X_hat).float()
         wf = w.float()
-        loss = _masked_smooth_l1(e, wf, n, self.beta)
+        if self.horizon_loss == "every_step" and self.horizon_steps > 1:
+            H = self.horizon_steps
+            path, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, H, True)
+            errs = [self.position_error(desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H),
+                                        path[j - 1]).float() for j in range(1, H + 1)]
+            loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / H
+            e = errs[-1]
+        else:
+            X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, self.horizon_steps)
+            e = self.position_error(desired, X_hat).float()
+            loss = _masked_smooth_l1(e, wf, n, self.beta)
         if self.rate_weight > 0.0:
             rate = (delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s
             loss = loss + self.rate_weight * _masked_smooth_l1(rate.unsqueeze(-1), wf, n, self.beta)

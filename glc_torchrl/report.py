@@ -1234,22 +1234,27 @@ except ImportError:  # pragma: no cover
 
 #: what a report is of: the paper's tables (write_report) or a robustness study
 #: (glc_torchrl.robustness.write_robustness_report); ``auto`` tells them apart by the conditions
-STUDIES = ("paper", "robustness")
+STUDIES = ("paper", "robustness", "ablation")
 
 
 def write_study_report(folder: str | os.PathLike, study: str = "auto", *, out: str | os.PathLike | None = None,
                        paper_csv: str | os.PathLike | None = None, figures: bool = True, load_tracks: bool = True,
                        note: str = "") -> Path:
-    """``write_report`` or ``write_robustness_report`` of ``folder``, as ``study`` says (``auto``: a
-    robustness study when a cell's perturbation is outside the paper's none / D1 / D2)."""
+    """``write_report``, ``write_robustness_report`` or ``write_ablation_report`` of ``folder``, as
+    ``study`` says (``auto``: a robustness study when a cell's perturbation is outside the paper's
+    none / D1 / D2, else an ablation when the GLC runs have more than one setting)."""
+    from glc_torchrl.ablation import is_ablation_folder, write_ablation_report
     from glc_torchrl.robustness import is_robustness_folder, write_robustness_report
 
     if study not in (*STUDIES, "auto"):
         raise ValueError(f"study = {study!r}; studies: auto, {', '.join(STUDIES)}")
     if study == "auto":
-        study = "robustness" if is_robustness_folder(folder) else "paper"
+        study = ("robustness" if is_robustness_folder(folder)
+                 else "ablation" if is_ablation_folder(folder) else "paper")
     if study == "robustness":
         return write_robustness_report(folder, out=out, figures=figures, note=note)
+    if study == "ablation":
+        return write_ablation_report(folder, out=out, note=note)
     return write_report(folder, out=out, paper_csv=paper_csv, figures=figures, load_tracks=load_tracks, note=note)
 
 

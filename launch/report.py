@@ -5,6 +5,7 @@ figures and a run index, written into the folder (or --out).
     python launch/report.py outputs/eval --out /tmp/report          # a folder of several sweeps
     python launch/report.py DIR --paper-csv shared/paper/paper_results.csv --no-figures
     python launch/report.py outputs/experiments/robustness/<date>   # robustness.md (auto-detected)
+    python launch/report.py outputs/experiments/ablation/<date>     # ablation.md (auto-detected)
 
 Writes report.md, table2.csv ... table6.csv (the paper's layout), cells.csv (one row per cell),
 run_index.csv / run_index.md and figures/*.png. The logic is glc_torchrl.report. A robustness
@@ -32,9 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paper-csv", type=Path, default=PAPER_CSV, help=f"the paper's numbers (default {PAPER_CSV})")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: the folder itself)")
     ap.add_argument("--no-figures", action="store_true", help="tables, summary and run index only")
-    ap.add_argument("--study", choices=("auto", "paper", "robustness"), default="auto",
-                    help="the paper's tables or a robustness study (auto: robustness when a cell's perturbation "
-                         "is outside none / D1 / D2)")
+    ap.add_argument("--study", choices=("auto", "paper", "robustness", "ablation"), default="auto",
+                    help="the paper's tables, a robustness study or a GLC ablation (auto: robustness when a "
+                         "cell's perturbation is outside none / D1 / D2, else ablation when the GLC runs have "
+                         "more than one setting)")
     ap.add_argument("--no-track-files", action="store_true",
                     help="draw curvature from the traces instead of loading the track files")
     args = ap.parse_args(argv)

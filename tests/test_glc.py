@@ -16,6 +16,7 @@ from glc_torchrl.controllers.glc import (
     hardtanh2,
     make_glc_policy,
 )
+from glc_torchrl.models.glc import rate_limited
 from glc_torchrl.models.graphs import glc_inputs_from_td
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
@@ -263,6 +264,58 @@ def test_rate_term_and_horizon_change_the_glc_loss(stadium_track):
         GLCLoss(glc, gvm, 0.1, rate_weight=float("nan"))
 
 
+def test_rate_limited_moves_at_most_c_and_passes_the_gradient_straight_through():
+    prev = torch.full((2001,), 0.1, dtype=torch.float64)
+    delta = torch.linspace(-1, 1, 2001, dtype=torch.float64, requires_grad=True)
+    out = rate_limited(delta, prev, 0.03)
+    assert (out - prev).abs().max() <= 0.03 + 1e-15
+    near = (delta.detach() - prev).abs() < 0.03
+    assert torch.allclose(out.detach()[near], delta.detach()[near], rtol=0, atol=1e-15)  # within: the command
+    assert torch.all(out[1:] >= out[:-1] - 1e-15)  # monotone, to rounding
+    (out * torch.arange(2001.0, dtype=torch.float64)).sum().backward()
+    assert torch.equal(delta.grad, torch.arange(2001.0, dtype=torch.float64))  # identity, saturated or not
+
+
+def test_rate_limited_glc_command_moves_at_most_the_limit_per_step(stadium_track):
+    ro = _stream(stadium_track, 20, batch=2).reshape(-1)
+    ro["prev_steer_cmd_rad"] = torch.linspace(-0.5, 0.5, ro.shape[0], dtype=torch.float64)
+    gvm, glc = _nets(out_init_scale=50.0)  # a saturating net: its raw commands jump far
+    free, _ = glc.command(ro, 0.1, "lookahead", 3.0)
+    limited, _ = glc.command(ro, 0.1, "lookahead", 3.0, steer_rate_limit_rad_s=0.2)
+    step = (limited.double() - ro["prev_steer_cmd_rad"]).abs()
+    assert (free.double() - ro["prev_steer_cmd_rad"]).abs().max() > 0.1
+    assert step.max() <= 0.2 * 0.1 + 1e-6  # float32 command: rounding only
+    gvm, glc = _nets()  # unsaturated, from the recorded commands
+    ro = _stream(stadium_track, 20, batch=2).reshape(-1)
+    loss = GLCLoss(glc, gvm, 0.1, error="lateral", desired="lookahead", lookahead_steps=3, horizon_steps=3,
+                   steer_rate_limit_rad_s=0.2)(ro)["loss_glc"]
+    loss.backward()  # the GVM rollout sees the limited command; the gradient reaches the GLC
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in glc.parameters())
+    with pytest.raises(ValueError, match="steer_rate_limit_rad_s"):
+        GLCLoss(glc, gvm, 0.1, steer_rate_limit_rad_s=-1.0)
+
+
+def test_every_step_horizon_loss_averages_the_previewed_path(stadium_track):
+    ro = _stream(stadium_track, 20)
+    gvm, glc = _nets()
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=6.0)
+    one_end = GLCLoss(glc, gvm, 0.1, horizon_steps=1, **kw)(ro)["loss_glc"]
+    one_every = GLCLoss(glc, gvm, 0.1, horizon_steps=1, horizon_loss="every_step", **kw)(ro)["loss_glc"]
+    assert float(one_every) == float(one_end)  # H = 1: the same computation
+    end = GLCLoss(glc, gvm, 0.1, horizon_steps=6, **kw)(ro)
+    every = GLCLoss(glc, gvm, 0.1, horizon_steps=6, horizon_loss="every_step", **kw)(ro)
+    # the path's errors to nearer points are smaller than the end's: the mean is below the end's loss
+    assert 0.0 < float(every["loss_glc"]) < float(end["loss_glc"])
+    assert_close_across_paths(every["position_error_m"], end["position_error_m"], steps=6, msg="end point")
+    every["loss_glc"].backward()
+    assert all(p.grad is None for p in gvm.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in glc.parameters())
+    with pytest.raises(ValueError, match="needs desired='lookahead'"):
+        GLCLoss(glc, gvm, 0.1, horizon_steps=3, horizon_loss="every_step")
+    with pytest.raises(ValueError, match="horizon_loss"):
+        GLCLoss(glc, gvm, 0.1, horizon_loss="middle")
+
+
 def test_gvm_rollout_of_one_step_is_the_one_step_prediction(stadium_track):
     from glc_torchrl.models.graphs import gvm_inputs_from_td
     from glc_torchrl.objectives import state_from_td
@@ -289,10 +342,14 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
     nominal = make_params(get_vehicle("tesla_model3"), 1, dtype=torch.float64)
     p = glc_checkpoint_path(cfg.controller, nominal, "dynamic", 0.1, "tesla_model3")
     assert p.parent == tmp_path / "cache" / "checkpoints" and "improved_tesla_model3_dynamic" in p.name
-    for change in (["controller.variant=paper"], ["controller.rate_weight=0.5"], ["controller.pretrain_steps=81"]):
+    for change in (["controller.variant=paper"], ["controller.rate_weight=0.5"], ["controller.pretrain_steps=81"],
+                   ["controller.steer_rate_limit_rad_s=0.2"]):
         assert glc_checkpoint_path(_glc_cfg(change).controller, nominal, "dynamic", 0.1, "tesla_model3") != p
     assert glc_checkpoint_path(_glc_cfg(["controller.lr_glc=1e-3"]).controller, nominal, "dynamic", 0.1,
                                "tesla_model3") == p  # online-only settings share the checkpoint
+    # a setting added later, at its off value, keeps the files made before it existed
+    assert glc_checkpoint_path(_glc_cfg(["controller.steer_rate_limit_rad_s=0"]).controller, nominal, "dynamic",
+                               0.1, "tesla_model3") == p
     prius = make_params(get_vehicle("toyota_prius"), 1, dtype=torch.float64)
     assert glc_checkpoint_path(cfg.controller, prius, "dynamic", 0.1, "toyota_prius") != p
     assert glc_checkpoint_path(_glc_cfg(["controller.checkpoint=none"]).controller, nominal, "dynamic", 0.1) is None

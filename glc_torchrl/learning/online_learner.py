@@ -104,13 +104,15 @@ def grads_over_learners(terms: Callable, num_learners: int, in_graph: bool = Fal
 class _Steer(nn.Module):
     """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward."""
 
-    def __init__(self, glc: GraphLateralController, t_s: float, desired: str, lookahead_steps: float):
+    def __init__(self, glc: GraphLateralController, t_s: float, desired: str, lookahead_steps: float,
+                 steer_rate_limit_rad_s: float):
         super().__init__()
         self.glc = glc
         self.t_s, self.desired, self.lookahead_steps = t_s, desired, lookahead_steps
+        self.steer_rate_limit_rad_s = steer_rate_limit_rad_s
 
     def forward(self, rows: Mapping) -> Tensor:
-        return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps)[0]
+        return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps, self.steer_rate_limit_rad_s)[0]
 
 
 class OnlineGLCLearner:
@@ -125,7 +127,8 @@ class OnlineGLCLearner:
         gvm_epsilon: the paper's gate: a learner's GVM is stepped only when its batch's one-step
             position RMSE (m) exceeds it (0 = always, the paper's runs); a float or E floats.
         train_gvm, train_glc: False freezes that network (losses are still computed and returned).
-        glc_error, desired, lookahead_steps, rate_weight, horizon_steps: ``GLCLoss``'s.
+        glc_error, desired, lookahead_steps, rate_weight, horizon_steps, steer_rate_limit_rad_s,
+            horizon_loss: ``GLCLoss``'s.
         glc_loss: the GLC's LossModule class (a subclass of ``GLCLoss`` for another error, e.g.
             one overriding ``position_error``).
         compile: run the online step and the policy forward through ``torch.compile``.
@@ -135,19 +138,21 @@ class OnlineGLCLearner:
                  num_learners: int = 1, lr_gvm: float = 1e-3, lr_glc: float = 1e-3,
                  gvm_epsilon: float | Sequence[float] = 0.0, train_gvm: bool = True, train_glc: bool = True,
                  glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
-                 rate_weight: float = 0.0, horizon_steps: int = 1, glc_loss: type[GLCLoss] = GLCLoss,
-                 compile: bool = False):
+                 rate_weight: float = 0.0, horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0,
+                 horizon_loss: str = "end", glc_loss: type[GLCLoss] = GLCLoss, compile: bool = False):
         if int(num_learners) < 1:
             raise ValueError(f"num_learners must be >= 1, got {num_learners!r}")
         self.E = int(num_learners)
         self.t_s = float(t_s)
         self.settings = dict(glc_error=glc_error, desired=desired, lookahead_steps=float(lookahead_steps),
-                             rate_weight=float(rate_weight), horizon_steps=int(horizon_steps))
+                             rate_weight=float(rate_weight), horizon_steps=int(horizon_steps),
+                             steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss))
         gvm, glc = copy.deepcopy(gvm), copy.deepcopy(glc)
         self.gvm_loss = GVMLoss(gvm, t_s)
         self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error, desired=desired, lookahead_steps=lookahead_steps,
-                                rate_weight=rate_weight, horizon_steps=horizon_steps)
-        self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps))
+                                rate_weight=rate_weight, horizon_steps=horizon_steps,
+                                steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss))
+        self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps), float(steer_rate_limit_rad_s))
         self._nets = {"gvm": gvm, "glc": glc}
         self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
         #: the learners' weights, [E, P] per network (the truth; the modules are skeletons)

@@ -3,11 +3,17 @@
     phi_c   = G2O_c(G_c)                                  (GLC_SPEC: 4 current + 4 desired nodes)
     w       = MLP_c((phi_c^desired)^f - (phi_c^current)^f)   (4 M -> 1)
     delta_k = clamp(2 w, -1, 1)  (rad)
+    delta_k <- delta_{k-1} + clamp(delta_k - delta_{k-1}, -r t_s, r t_s)  (ours, ``steer_rate_limit_rad_s`` r > 0)
 
-**HardTanh.** The paper prints 1 for w > 1, -1 for w < -1, 2w otherwise, which jumps at |w| = 0.5;
-we use the continuous reading ``clamp(2 w, -1, 1)`` (see /work/shared/paper/README.md). Its
-gradient is 2 inside |w| < 0.5 and 0 beyond (a saturated output does not learn back by itself;
-Adam's momentum and the changing inputs move it out in practice).
+**Rate-limited command (ours).** With r > 0 the command moves from the previous one by at most
+r t_s per step, so the steering rate is bounded by construction; the GVM rollout of the loss sees
+the limited command. The limiter's gradient is taken as the identity (straight-through): the GLC
+learns the command it wants as without the limit, and the limit shapes what the car gets. Two
+designs with the true gradient failed the pre-training's closed loop (docs/design_record.md): a
+smooth limiter prev + c tanh((delta - prev) / c) (its gradient vanishes far from prev: 83 and 34
+exits from the circuit in 1500 steps for seeds 0 and 1) and the network's output as the rate,
+prev + c tanh(w) (12 to 19 exits; our guess: its warm start on Stanley's states, whose previous
+command was already close to right, taught it small increments, not to correct its own command).
 
 ``GraphLateralController.command(rows, ...)`` is the one place the steering command is computed
 from the env's observation (desired point, G_c features, network): the policy and ``GLCLoss`` both
@@ -24,12 +30,20 @@ from glc_torchrl.models.g2o import G2O, EdgeType, flatten_nodes
 from glc_torchrl.models.graphs import desired_from_td, glc_inputs_from_td, make_glc_spec
 from glc_torchrl.models.gvm import make_mlp
 
-__all__ = ["GraphLateralController", "hardtanh2"]
+__all__ = ["GraphLateralController", "hardtanh2", "rate_limited"]
 
 
 def hardtanh2(w: Tensor) -> Tensor:
     """The continuous reading of the paper's HardTanh: ``clamp(2 w, -1, 1)``."""
     return torch.clamp(2.0 * w, -1.0, 1.0)
+
+
+def rate_limited(delta: Tensor, prev: Tensor, max_step_rad: float) -> Tensor:
+    """``prev + clamp(delta - prev, -c, c)`` with ``c`` = ``max_step_rad`` (> 0); its gradient with
+    respect to ``delta`` is the identity (straight-through; module doc)."""
+    c = float(max_step_rad)
+    limited = prev + torch.clamp(delta - prev, -c, c)
+    return delta + (limited - delta).detach()
 
 
 class GraphLateralController(nn.Module):
@@ -66,12 +80,16 @@ class GraphLateralController(nn.Module):
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor]) -> Tensor:
         return hardtanh2(self.raw(x, edge_attr))
 
-    def command(self, rows: Mapping, t_s: float, desired: str = "algorithm1", lookahead_steps: float = 1.0
-                ) -> tuple[Tensor, Tensor]:
+    def command(self, rows: Mapping, t_s: float, desired: str = "algorithm1", lookahead_steps: float = 1.0,
+                steer_rate_limit_rad_s: float = 0.0) -> tuple[Tensor, Tensor]:
         """``(delta [N] float32 rad, Y_d [N, 6])`` for the observation rows (env keys, batch [N]).
 
         ``desired``/``lookahead_steps``: how Y_d is chosen (``graphs.desired_from_td``).
+        ``steer_rate_limit_rad_s`` > 0: the command rate-limited from ``prev_steer_cmd_rad`` (module doc).
         """
         y_d = desired_from_td(rows, desired, t_s, lookahead_steps)
         x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d)
-        return self(x, ea), y_d
+        delta = self(x, ea)
+        if steer_rate_limit_rad_s > 0.0:
+            delta = rate_limited(delta, rows["prev_steer_cmd_rad"].to(delta.dtype), steer_rate_limit_rad_s * float(t_s))
+        return delta, y_d

@@ -96,7 +96,7 @@ class GraphVehicleModel(nn.Module):
 
     def forward(self, x: Mapping[str, Tensor], edge_attr: Mapping[EdgeType, Tensor], state: Tensor,
                 steer_rad: Tensor, throttle: Tensor, brake: Tensor | None, params: Mapping[str, Any],
-                t_s: float, steps: int = 1) -> tuple[Tensor, Tensor]:
+                t_s: float, steps: int = 1, trajectory: bool = False) -> tuple[Tensor, Tensor]:
         """One-step prediction (``steps`` > 1: an open-loop rollout, see below).
 
         ``x, edge_attr``: G_m features (``gvm_inputs_from_td`` / ``gvm_graph_inputs``) built with the
@@ -106,6 +106,7 @@ class GraphVehicleModel(nn.Module):
         ``steps`` > 1 (ours, the GLC's multi-step loss): Euler steps with the actuators held and the
         correction (Gamma, b) of step k held, so only the bicycle prior is re-evaluated along the
         rollout (the graph features of predicted states would need the track geometry).
+        ``trajectory``: return every predicted state, ``[steps, B, 4]`` (X_hat_{k+1} ... X_hat_{k+steps}).
         """
         gamma, b = self.correction(x, edge_attr)
         steer = steer_rad.to(state.dtype)
@@ -113,11 +114,12 @@ class GraphVehicleModel(nn.Module):
         brk = None if brake is None else brake.to(state.dtype)
         g = gamma.to(state.dtype)
         bb = None if b is None else b.to(state.dtype)
-        X = state
+        X, path = state, []
         for _ in range(int(steps)):
             chi_dot = self.apply_correction(g, bb, kinematic_bicycle_derivative(X, steer, thr, params, brk), X[..., 2])
             X = X + chi_dot * t_s
-        return X, gamma
+            path.append(X)
+        return (torch.stack(path) if trajectory else X), gamma
 
     def apply_correction(self, g: Tensor, b: Tensor | None, f: Tensor, theta: Tensor) -> Tensor:
         """chi_dot from Gamma, b and the prior's f. ``frame="global"`` (the paper): element-wise on

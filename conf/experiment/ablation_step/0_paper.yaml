@@ -1,0 +1,7 @@
+# @package _global_
+# Ablation step: the paper's GLC as printed (controller.variant=paper)
+defaults:
+  - /experiment/ablation_step/_glc_rows
+  - _self_
+controller:
+  error: xy
