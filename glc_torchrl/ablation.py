@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from glc_torchrl.controllers.glc import GLC_VARIANTS, LATER_SETTING_DEFAULTS
-from glc_torchrl.report import PERTURBATIONS, _write_csv, collect_records, markdown_table, metric_value
+from glc_torchrl.report import PERTURBATIONS, _write_csv, collect_records, markdown_table, ranked_value
 
 __all__ = ["SETTING_KEYS", "settings_of", "is_ablation_folder", "ablation_steps", "ablation_rows",
            "write_ablation_report"]
@@ -79,23 +79,27 @@ def ablation_steps(records: Sequence[Mapping]) -> list[dict]:
     return steps
 
 
-def _value(rec: Mapping, metric: str) -> float:
-    """The metric of a completed lap; +inf for a lost lap (it counts as the highest value)."""
-    if rec.get("status") != "ok":
-        return math.inf
-    v = metric_value(rec.get("results"), metric)
-    return math.inf if v is None else float(v)
-
-
 def _per_track(recs: Sequence[Mapping], metric: str) -> dict[str, float]:
     by_track: dict[str, list[float]] = {}
     for r in recs:
-        by_track.setdefault(r["track"], []).append(_value(r, metric))
+        by_track.setdefault(r["track"], []).append(ranked_value(r, metric))
     return {t: statistics.median(v) for t, v in by_track.items()}
 
 
+def _summary(step: Any, change: str, perturbation: str, recs: Sequence[Mapping]) -> dict[str, Any]:
+    """The row of ``recs`` (one step, one perturbation): laps, tracks, the medians of METRICS."""
+    row: dict[str, Any] = {"step": step, "change": change, "perturbation": perturbation,
+                           "laps": f"{sum(r.get('status') == 'ok' for r in recs)}/{len(recs)}",
+                           "tracks": len({r["track"] for r in recs})}
+    for metric, _ in METRICS:
+        med = statistics.median(_per_track(recs, metric).values())
+        row[metric] = med if math.isfinite(med) else None
+    return row
+
+
 def ablation_rows(records: Sequence[Mapping], reference: str = REFERENCE_CONTROLLER) -> list[dict]:
-    """One row per (step, perturbation): laps, medians and, with ``reference`` runs, the counts."""
+    """One row per (step, perturbation): laps, medians and, with ``reference`` runs, the counts;
+    then the reference's own rows, for scale."""
     ref = [r for r in records if r.get("controller") == reference]
     rows = []
     for i, step in enumerate(ablation_steps(records)):
@@ -103,29 +107,17 @@ def ablation_rows(records: Sequence[Mapping], reference: str = REFERENCE_CONTROL
             recs = [r for r in step["records"] if r.get("perturb") == p]
             if not recs:
                 continue
-            row: dict[str, Any] = {"step": i, "change": step["label"], "perturbation": p,
-                                   "laps": f"{sum(r.get('status') == 'ok' for r in recs)}/{len(recs)}",
-                                   "tracks": len({r["track"] for r in recs})}
+            row = _summary(i, step["label"], p, recs)
             ref_p = [r for r in ref if r.get("perturb") == p]
-            for metric, _ in METRICS:
-                per = _per_track(recs, metric)
-                med = statistics.median(per.values())
-                row[metric] = med if math.isfinite(med) else None
-                if ref_p:
-                    ref_per = _per_track(ref_p, metric)
-                    both = [t for t in per if t in ref_per]
-                    row[f"{metric}_le_{reference}"] = f"{sum(per[t] <= ref_per[t] for t in both)}/{len(both)}"
+            for metric, _ in METRICS if ref_p else ():
+                per, ref_per = _per_track(recs, metric), _per_track(ref_p, metric)
+                both = [t for t in per if t in ref_per]
+                row[f"{metric}_le_{reference}"] = f"{sum(per[t] <= ref_per[t] for t in both)}/{len(both)}"
             rows.append(row)
-    for p in PERTURBATIONS:  # the reference itself, for scale
+    for p in PERTURBATIONS:
         recs = [r for r in ref if r.get("perturb") == p]
         if recs:
-            row = {"step": reference, "change": f"controller={reference} (reference)", "perturbation": p,
-                   "laps": f"{sum(r.get('status') == 'ok' for r in recs)}/{len(recs)}",
-                   "tracks": len({r["track"] for r in recs})}
-            for metric, _ in METRICS:
-                med = statistics.median(_per_track(recs, metric).values())
-                row[metric] = med if math.isfinite(med) else None
-            rows.append(row)
+            rows.append(_summary(reference, f"controller={reference} (reference)", p, recs))
     return rows
 
 

@@ -286,8 +286,8 @@ class GLCLoss(LossModule):
         if self.horizon_loss == "every_step" and self.horizon_steps > 1:
             H = self.horizon_steps
             path, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, H, True)
-            errs = [self.position_error(desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H),
-                                        path[j - 1]).float() for j in range(1, H + 1)]
+            points = [desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H) for j in range(1, H)]
+            errs = [self.position_error(y, X_j).float() for y, X_j in zip([*points, desired], path)]
             loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / H
             e = errs[-1]
         else:

@@ -391,6 +391,13 @@ def build_tables(records: Sequence[Mapping], paper_rows: Iterable[Mapping]) -> l
     return tables
 
 
+def ranked_value(rec: Mapping, metric: str, segment: str = "overall") -> float:
+    """A run's metric for ranking seeds: the value of a completed lap, +inf for a lost lap or a
+    missing value (a lost lap counts as the highest value)."""
+    v = metric_value(rec.get("results"), metric, segment)
+    return v if rec.get("status") == "ok" and v is not None else math.inf
+
+
 def seed_cell(recs: Sequence[Mapping], col: Column, paper: float | None) -> Cell:
     """The cell of ``col`` from its runs: one run as it is; several controller seeds as their median,
     a seed that did not complete the lap counting as the highest value (so the cell is a lap lost
@@ -411,7 +418,7 @@ def seed_cell(recs: Sequence[Mapping], col: Column, paper: float | None) -> Cell
     vals = [one(r) for r in recs]
     if all(ok and v is None for v, ok in vals):
         return Cell(None, paper, "n/a", record=dict(recs[0]), seeds=len(recs), runs=[dict(r) for r in recs])
-    key = [(v if ok and v is not None else math.inf) for v, ok in vals]
+    key = [ranked_value(r, col.metric, col.segment) for r in recs]
     order = sorted(range(len(recs)), key=lambda i: key[i])
     n = len(order)
     lo_i, hi_i = order[(n - 1) // 2], order[n // 2]

@@ -118,7 +118,8 @@ class GraphVehicleModel(nn.Module):
         for _ in range(int(steps)):
             chi_dot = self.apply_correction(g, bb, kinematic_bicycle_derivative(X, steer, thr, params, brk), X[..., 2])
             X = X + chi_dot * t_s
-            path.append(X)
+            if trajectory:
+                path.append(X)
         return (torch.stack(path) if trajectory else X), gamma
 
     def apply_correction(self, g: Tensor, b: Tensor | None, f: Tensor, theta: Tensor) -> Tensor:

@@ -1,7 +1,7 @@
 # @package _global_
-# Ablation step: the x-y error projected on the path normal
+# Ablation step: + the x-y error projected on the path normal
 defaults:
-  - /experiment/ablation_step/_glc_rows
+  - /experiment/ablation_step/0_paper
   - _self_
 controller:
   error: lateral

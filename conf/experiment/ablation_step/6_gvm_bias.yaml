@@ -1,12 +1,7 @@
 # @package _global_
 # Ablation step: + the GVM's additive bias channel
 defaults:
-  - /experiment/ablation_step/_glc_rows
+  - /experiment/ablation_step/5_rate_term
   - _self_
 controller:
-  error: lateral
-  desired: lookahead
-  lookahead_steps: 3.0
-  horizon_steps: 3
-  rate_weight: 3.0e-3
   gvm_bias: true

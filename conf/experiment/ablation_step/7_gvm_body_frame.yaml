@@ -1,13 +1,7 @@
 # @package _global_
 # Ablation step: + the GVM correction in the car's frame (= controller.variant=improved)
 defaults:
-  - /experiment/ablation_step/_glc_rows
+  - /experiment/ablation_step/6_gvm_bias
   - _self_
 controller:
-  error: lateral
-  desired: lookahead
-  lookahead_steps: 3.0
-  horizon_steps: 3
-  rate_weight: 3.0e-3
-  gvm_bias: true
   gvm_frame: body
