@@ -4,8 +4,11 @@
     python benchmarks/bench_env.py --plants dynamic --batch 1 4096 --threads 1
     python benchmarks/bench_env.py --plants dynamic --batch 1 4096 --compile   # env.compile + plant.compile
 
-Prints medians over repeats of: the whole env.step, the plant step alone, the observation alone,
-the policy alone (ms) and env-steps/s of env.step. Runs on Kyalami from GLC_TRACKS_DIR.
+Prints medians over repeats of: the whole ``env.step`` (TorchRL's step: ``_step`` and its wrapper;
+the same input TensorDict each time, its "next" replaced), ``env.step`` followed by ``step_mdp``
+(a rollout's step), the plant step alone, the policy alone (ms), and env-steps/s of ``env.step``.
+With ``--compile`` a ``traceable`` plant's step and the observation run as one compiled graph
+(``TrackEnv(compile_observation=True)``). Runs on Kyalami from GLC_TRACKS_DIR.
 """
 
 from __future__ import annotations
@@ -42,14 +45,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--track", default="kyalami")
     ap.add_argument("--compile", action="store_true",
-                    help="torch.compile the observation geometry (env.compile) and the plant (plant.compile)")
+                    help="env.compile (a traceable plant's step with the observation as one compiled graph) "
+                         "and plant.compile (the plant's own compiled step, used where the env does not fuse)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     track = load_track(args.track)
     ref = build_reference(track)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, track {args.track}, "
           f"compiled: {args.compile}")
-    print("| plant | B | env.step ms | env-steps/s | plant ms | observe ms | policy ms | warm-up s |")
+    print("| plant | B | env.step ms | env-steps/s | env.step + step_mdp ms | plant ms | policy ms | warm-up s |")
     print("|---|---|---|---|---|---|---|---|")
     for plant_name in args.plants:
         for B in args.batch:
@@ -63,14 +67,13 @@ def main() -> None:
                 td = policy(step_mdp(env.step(td)))
             warm_s = time.perf_counter() - t0
             repeats = 200 if B <= 64 else 30
-            t_env = _median_ms(lambda: env.step(td.clone()), repeats)
+            t_env = _median_ms(lambda: env.step(td), repeats)  # reads the root, writes td["next"] anew
+            t_loop = _median_ms(lambda: step_mdp(env.step(td)), repeats)
             action = torch.stack([td["steer_cmd_rad"], td["throttle"], td["brake"]], -1)
             t_plant = _median_ms(lambda: env.plant.step(td["plant_state"], action, td["params"], env.dt_s), repeats)
-            t_obs = _median_ms(lambda: env._observe(td["plant_state"], td["params"], td["progress_s_m"], td["t_s"],
-                                                    td["step_count"], td["steer_cmd_rad"], prev_s=td["frenet_s_m"]),
-                               repeats)
             t_pol = _median_ms(lambda: policy(td.clone()), repeats)
-            print(f"| {plant_name} | {B} | {t_env:.3f} | {B / t_env * 1e3:,.0f} | {t_plant:.3f} | {t_obs:.3f} | {t_pol:.3f} | {warm_s:.1f} |")
+            print(f"| {plant_name} | {B} | {t_env:.3f} | {B / t_env * 1e3:,.0f} | {t_loop:.3f} | {t_plant:.3f} | "
+                  f"{t_pol:.3f} | {warm_s:.1f} |")
 
 
 if __name__ == "__main__":

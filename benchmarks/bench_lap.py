@@ -7,7 +7,7 @@
 Prints, per run: steps/s of the whole loop, and where a step's time goes: the policy, the online
 learners' updates, the recorder (trace, MCAP), and the env step with what drives it: the Collector,
 or for online learners launch/run.py's OneFrameDriver ("outside the controller" = env + driver +
-recorder). Then the Collector alone: the same env driven by a
+recorder; the per-step figures leave out the env's compile, printed beside them). Then the Collector alone: the same env driven by a
 policy that only writes a constant command, through the Collector at the run's frames per batch,
 at one frame per batch (online learners), and by a plain ``env.step`` / ``step_mdp`` loop; and
 PendulumEnv with a random policy through the Collector at the run's frames per batch. Tracks from
@@ -47,6 +47,8 @@ def run_lap(overrides: list[str]) -> dict:
     t = res["timing"]
     n = max(1, res["steps"])
     return {"steps": res["steps"], "wall_s": t["wall_s"], "steps_per_s": res["steps"] / t["wall_s"],
+            "env_compile_s": t["env_compile_s"],
+            "steady_steps_per_s": res["steps"] / (t["wall_s"] - t["env_compile_s"]),
             "policy_ms": 1e3 * t["policy_s"] / n, "update_ms": 1e3 * t["learner_update_s"] / n,
             "recorder_ms": 1e3 * t["recorder_s"] / n, "env_driver_ms": t["env_and_driver_ms_per_step"],
             "outside_ms": t["outside_controller_ms_per_step"], "reason": res["terminated_reason"],
@@ -130,12 +132,13 @@ def main() -> None:
     if args.glc_steps:
         laps[f"glc ({args.glc_steps} steps, MCAP on)"] = run_lap(
             ["controller=glc", f"track={args.track}", f"run.max_steps={args.glc_steps}", *env_o])
-    print("| run | steps | steps/s | policy ms | learner update ms | recorder ms | env + driver ms | "
-          "outside the controller ms |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| run | steps | steps/s | env compile s | steps/s, env compile left out | policy ms | learner update ms | "
+          "recorder ms | env + driver ms | outside the controller ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, r in laps.items():
-        print(f"| {name} | {r['steps']} ({r['reason']}) | {r['steps_per_s']:.0f} | {r['policy_ms']:.3f} | "
-              f"{r['update_ms']:.3f} | {r['recorder_ms']:.3f} | {r['env_driver_ms']:.3f} | {r['outside_ms']:.3f} |")
+        print(f"| {name} | {r['steps']} ({r['reason']}) | {r['steps_per_s']:.0f} | {r['env_compile_s']:.1f} | "
+              f"{r['steady_steps_per_s']:.0f} | {r['policy_ms']:.3f} | {r['update_ms']:.3f} | {r['recorder_ms']:.3f} | "
+              f"{r['env_driver_ms']:.3f} | {r['outside_ms']:.3f} |")
     for name, r in laps.items():
         if r["compile_s"]:
             print(f"{name}: p50 {', '.join(f'{k} {v:.3f}' for k, v in r['p50'].items())}; compile s "
@@ -148,8 +151,11 @@ def main() -> None:
     for name, v in costs.items():
         print(f"| TrackEnv, {name} | {v:.0f} | {1e3 / v:.3f} |")
     print(f"| PendulumEnv + RandomPolicy, collector_fpb{fpb} | {pend:.0f} | {1e3 / pend:.3f} |")
-    stan = laps["stanley (full lap, MCAP on)"]["steps_per_s"]
-    print(f"\nStanley lap / PendulumEnv steps/s: {stan:.0f} / {pend:.0f} = {stan / pend:.2f} (goal >= 0.5)")
+    lap = laps["stanley (full lap, MCAP on)"]
+    stan, steady = lap["steps_per_s"], lap["steady_steps_per_s"]
+    print(f"\nStanley lap / PendulumEnv steps/s: {stan:.0f} / {pend:.0f} = {stan / pend:.2f}; the env's compile "
+          f"({lap['env_compile_s']:.1f} s, once per process) left out: {steady:.0f} / {pend:.0f} = {steady / pend:.2f} "
+          "(goal >= 0.5)")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from torchrl.envs.utils import step_mdp
 
 from envs.track_env import TERMINATION_REASONS, TrackEnv
 
@@ -70,8 +71,9 @@ class TrackDrivingEnv(gym.Env):
         td.set("steer_cmd_rad", torch.tensor([a[0]], dtype=torch.float64))
         td.set("throttle", torch.tensor([a[1]], dtype=torch.float64))
         td.set("brake", torch.tensor([a[2]], dtype=torch.float64))
-        nxt = self._env.step(td).get("next")
-        self._td = nxt
+        out = self._env.step(td)
+        nxt = out.get("next")
+        self._td = step_mdp(out)  # the next root: the observation plus the params it carries
         reward = float(nxt.get("reward")[0, 0])
         terminated = bool(nxt.get("terminated")[0, 0])
         truncated = bool(nxt.get("truncated")[0, 0])

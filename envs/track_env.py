@@ -124,9 +124,20 @@ class TrackEnv(EnvBase):
             from glc_torchrl.compiling import MaybeCompiled
 
             self._measure = MaybeCompiled(self._measure_math, self._measure_math, "env observation")
+        #: a ``traceable`` plant's step and the observation as one compiled graph (None: separate calls)
+        self._fused = None
+        self._plant_keys = frozenset(plant.param_keys)
+        if self.observation_compiled and plant.traceable and not plant.needs_observation:
+            self._fused = MaybeCompiled(self._transition_math, self._transition_math, "env step")
         self._make_spec()
         self._generator = torch.Generator(device="cpu")
         self._set_seed(seed)
+
+    @property
+    def compile_s(self) -> float:
+        """Seconds this env has spent compiling so far (the first call of each compiled function,
+        ``compile_observation``); 0 when nothing compiled."""
+        return float(sum(getattr(f, "compile_s", None) or 0.0 for f in (self._fused, self._measure)))
 
     # ------------------------------------------------------------------ specs
     def _make_spec(self) -> None:
@@ -172,11 +183,14 @@ class TrackEnv(EnvBase):
             truth=Composite(pose=Unbounded(shape=(*B, 3), **f64), speed_m_s=scalar(), frenet_s_m=scalar(),
                             lateral_error_m=scalar(), heading_error_rad=scalar(), curvature_1_m=scalar(),
                             shape=B, device=self.device),
-            params=composite_like(self.default_params),
             **extra,
             shape=B,
             device=self.device,
         )
+        # The physical parameters are an input the env reads, not something a step produces: TorchRL's
+        # state spec. A step does not write them into "next"; step_mdp carries the root's forward
+        # (a third fewer leaves per frame for step_mdp and the Collector); reset returns them.
+        self.state_spec = Composite(params=composite_like(self.default_params), shape=B, device=self.device)
         self.action_spec = Composite(
             steer_cmd_rad=Bounded(-STEER_LIMIT_RAD, STEER_LIMIT_RAD, shape=B, **f64),
             throttle=Bounded(0.0, 1.0, shape=B, **f64),
@@ -222,7 +236,8 @@ class TrackEnv(EnvBase):
         # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
         progress = s0.clone()
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
-        out, _ = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
+        out = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
+        out.set("params", params)
         memory = self._initial_memory(params)
         if memory is not None:
             out.set("perturb_memory", memory)
@@ -232,8 +247,11 @@ class TrackEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, td: TensorDictBase) -> TensorDictBase:
-        B = self.batch_size[0]
-        params = td.get("params")
+        params = td.get("params", None)
+        if params is None:
+            raise KeyError("TrackEnv.step: the TensorDict has no 'params' (a state key the step reads but does "
+                           "not write into 'next'); step the root that torchrl.envs.utils.step_mdp makes of the "
+                           "last step, not td['next']")
         state = td.get("plant_state")
         steps = td.get("step_count") + 1
         steer_cmd = td.get("steer_cmd_rad").to(self.dtype).clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
@@ -244,39 +262,72 @@ class TrackEnv(EnvBase):
         steer, memory = self._act(steer_cmd, params, t_now, td.get("perturb_memory", None))
         action = torch.stack([steer, throttle, brake], dim=-1)
         plant_params = self._plant_params(params, t_now)
-        if self.plant.needs_observation:
-            new_state = self.plant.step(state, action, plant_params, self.dt_s, observation=td)
+        obs_params = self._plant_params(params, steps.to(self.dtype) * self.dt_s)  # at the observation's time
+        body = self._body(params)
+        prev_s = td.get(("truth", "frenet_s_m"))
+        progress_prev = td.get("progress_s_m")
+        if self._fused is not None:
+            # state and action flat: a [1, n] tensor's first stride varies (n or 1), and each new stride recompiles
+            plant_inputs = self._plant_inputs(plant_params)
+            obs_inputs = plant_inputs if obs_params is plant_params else self._plant_inputs(obs_params)
+            new_state, o, true, progress, ahead, end = self._fused(
+                state.reshape(-1), action.reshape(-1), plant_inputs, obs_inputs, *body, progress_prev, prev_s, steps)
         else:
-            new_state = self.plant.step(state, action, plant_params, self.dt_s)
+            if self.plant.needs_observation:
+                new_state = self.plant.step(state, action, plant_params, self.dt_s, observation=td)
+            else:
+                new_state = self.plant.step(state, action, plant_params, self.dt_s)
+            new_state, finite = self._keep_finite(new_state, state)
+            o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
+                                                              self._measure)
+            end = self._termination(progress, true, finite, steps)
+        obs = self._assemble(new_state, o, true, progress, ahead, params, td.get("t_s") + self.dt_s, steps,
+                             steer_cmd, body)
+        obs.set("terminated_reason", end["reason"])
+        obs.set("lap_completed", end["lap_done"].unsqueeze(-1))
+        obs.set("reward", end["reward"])
+        obs.update(self._done_entries(end["terminated"], end["truncated"]))
+        if memory is not None:
+            obs.set("perturb_memory", memory)
+        return obs
 
-        finite = self.plant.is_finite(new_state)
+    def _transition_math(self, state, action, plant_params, obs_params, wheelbase, track_front, track_rear,
+                         progress_prev, prev_s, steps):
+        """One step's tensor maths, plant to termination, for a ``traceable`` plant: with
+        ``compile_observation`` it runs as one compiled graph (``_fused``). Tensors and dicts of
+        tensors in and out (``state`` and ``action`` flattened), the same functions as the step's
+        other path."""
+        B = self.batch_size[0]
+        state, action = state.view(B, -1), action.view(B, 3)
+        new_state = self.plant.step_tensors(state, action, plant_params, self.dt_s)
+        new_state, finite = self._keep_finite(new_state, state)
+        body = (wheelbase, track_front, track_rear)
+        o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
+                                                          self._measure_math)
+        return new_state, o, true, progress, ahead, self._termination(progress, true, finite, steps)
+
+    def _keep_finite(self, new_state, state):
         # A non-finite plant state ends the episode; its rows keep the last finite state so the
         # TensorDict stays usable and nothing computed before is lost.
-        new_state = torch.where(finite.unsqueeze(-1), new_state, state)
-        prev_s = td.get(("truth", "frenet_s_m"))
-        t = td.get("t_s") + self.dt_s
-        obs, (width_left, width_right) = self._observe(new_state, params, td.get("progress_s_m"), t, steps,
-                                                       steer_cmd, prev_s=prev_s)
+        finite = self.plant.is_finite(new_state)
+        return torch.where(finite.unsqueeze(-1), new_state, state), finite
 
-        lap_done = obs.get("progress_s_m") >= self.start_s_m + self.laps * self.lap_length_m
-        d = obs.get("lateral_error_m")
-        half_width = torch.where(d >= 0, width_left, width_right)
+    def _termination(self, progress, true, finite, steps) -> dict:
+        """Lap done, off track (|d| past the half width on its side plus the margin), non-finite,
+        truncated; the ``terminated_reason`` code and the reward -d^2."""
+        lap_done = progress >= self.start_s_m + self.laps * self.lap_length_m
+        d = true["lateral_error_m"]
+        half_width = torch.where(d >= 0, true["width_left_m"], true["width_right_m"])
         off_track = d.abs() > half_width + self.off_track_margin_m
         non_finite = ~finite
         terminated = lap_done | off_track | non_finite
         truncated = (steps >= self.max_steps) & ~terminated
-        reason = torch.full((B,), RUNNING, dtype=torch.int64, device=self.device)
-        reason = torch.where(truncated, MAX_STEPS, reason)
+        reason = torch.where(truncated, MAX_STEPS, torch.zeros_like(steps) + RUNNING)
         reason = torch.where(lap_done, LAP_COMPLETED, reason)
         reason = torch.where(off_track, OFF_TRACK, reason)
         reason = torch.where(non_finite, NON_FINITE, reason)
-        obs.set("terminated_reason", reason)
-        obs.set("lap_completed", lap_done.unsqueeze(-1))
-        obs.set("reward", -(d * d).unsqueeze(-1))
-        obs.update(self._done_entries(terminated, truncated))
-        if memory is not None:
-            obs.set("perturb_memory", memory)
-        return obs
+        return {"lap_done": lap_done, "terminated": terminated, "truncated": truncated, "reason": reason,
+                "reward": -(d * d).unsqueeze(-1)}
 
     # ------------------------------------------------------------------ perturbation channels
     def _kind_params(self, params: TensorDictBase, kind: str) -> TensorDictBase:
@@ -386,8 +437,8 @@ class TrackEnv(EnvBase):
 
     def _reference_ahead(self, progress: torch.Tensor) -> dict:
         horizon = self.horizon
-        return self._by_track(lambda track, ref, p: {"ref_window": ref.window(p, horizon),
-                                                     "desired": ref.desired_point(p)}, progress)
+        return self._by_track(lambda track, ref, p: dict(zip(("ref_window", "desired"), ref.ahead(p, horizon))),
+                              progress)
 
     def _measure_math(self, x, y, psi, speed, steer_applied, wheelbase, track_front, track_rear, prev_s) -> dict:
         """The observed keys of ``MEASURED_KEYS`` for cars at (x, y, psi, speed) with the applied
@@ -413,24 +464,40 @@ class TrackEnv(EnvBase):
             "width_right_m": g["width_right_m"],
         }
 
-    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
-        """Everything a controller sees, computed from the plant state (and, where an observation
-        perturbation acts, from the measured pose and speed); the true values under ``truth``.
+    def _plant_inputs(self, params) -> dict:
+        # only what the plant reads (its step and observe): each input of a compiled graph costs
+        # about a microsecond a call
+        return {k: v for k, v in params.items() if k in self._plant_keys}
 
-        Returns the observation TensorDict and the track half widths (left, right) at the car's s.
-        """
-        B = self.batch_size[0]
-        t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
-        o = self.plant.observe(state, self._plant_params(params, t_perturb))
-        body = (params.get("wheelbase_m"), params.get("track_front_m"), params.get("track_rear_m"))
-        true = self._measure(o["x_m"], o["y_m"], o["heading_rad"], o["speed_m_s"], o["steer_rad"], *body, prev_s)
-        widths = (true.pop("width_left_m"), true.pop("width_right_m"))
+    def _body(self, params) -> tuple:
+        return params.get("wheelbase_m"), params.get("track_front_m"), params.get("track_rear_m")
+
+    def _true_observation(self, state, obs_params, body, progress_prev, prev_s, measure):
+        """The plant's outputs ``o``, the true observed quantities (``measure``: ``_measure_math`` or
+        its compiled version) with the track half widths, the unwrapped progress and the reference
+        ahead of it. Tensors in, tensors out."""
+        o = self.plant.observe(state, obs_params)
+        true = measure(o["x_m"], o["y_m"], o["heading_rad"], o["speed_m_s"], o["steer_rad"], *body, prev_s)
         # Unwrapped progress: the change of s is taken modulo the lap (|ds| << L per step).
         half_lap = 0.5 * self.lap_length_m
         ds = torch.remainder(true["frenet_s_m"] - prev_s + half_lap, self.lap_length_m) - half_lap
         progress = progress_prev + ds
+        return o, true, progress, self._reference_ahead(progress)
 
-        seen, weights = true, {}
+    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
+        """The observation of cars in plant ``state`` (reset's; a step runs the same parts)."""
+        obs_params = self._plant_params(params, steps.to(self.dtype) * self.dt_s)
+        body = self._body(params)
+        o, true, progress, ahead = self._true_observation(state, obs_params, body, progress_prev, prev_s,
+                                                          self._measure)
+        return self._assemble(state, o, true, progress, ahead, params, t, steps, steer_cmd, body)
+
+    def _assemble(self, state, o, true, progress, ahead, params, t, steps, steer_cmd, body) -> TensorDictBase:
+        """Everything a controller sees: the true observation, or where an observation perturbation
+        acts, the one computed from the measured pose and speed; the true values under ``truth``."""
+        B = self.batch_size[0]
+        t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
+        seen, weights = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}, {}
         measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
         for c in self.perturbations:
             p = self._kind_params(params, c.kind)
@@ -448,7 +515,7 @@ class TrackEnv(EnvBase):
             "yaw_rate_rad_s": o["yaw_rate_rad_s"],
             "steer_applied_rad": o["steer_rad"],
             "prev_steer_cmd_rad": steer_cmd,
-            **self._reference_ahead(progress),
+            **ahead,
             "progress_s_m": progress,
             "t_s": t,
             "step_count": steps,
@@ -456,9 +523,7 @@ class TrackEnv(EnvBase):
             "lap_completed": torch.zeros(B, 1, dtype=torch.bool, device=self.device),
             "plant_state": state,
             "truth": TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device),
-            "params": params,
         }
         if weights:
             data["perturb_weight"] = TensorDict(weights, batch_size=self.batch_size, device=self.device)
-        obs = TensorDict(data, batch_size=self.batch_size, device=self.device)
-        return obs, widths
+        return TensorDict(data, batch_size=self.batch_size, device=self.device)

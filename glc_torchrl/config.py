@@ -97,7 +97,9 @@ class EnvConfig:
     laps: int = in_range(1, "[1, 100]")
     initial_speed_m_s: Optional[float] = in_range(None, "[0, 100]", "m/s")  # None: start at the reference speed
     start_s_m: float = in_range(0.0, "[0, 1e6]", "m")  # arc length of the start (wraps around the lap)
-    compile: bool = False  # torch.compile the observation's geometry (opt-in: ~20 s per batch size, then cached)
+    # torch.compile the step: a traceable plant's (kinematic, dynamic) with the observation as one graph,
+    # else the observation's geometry (opt-in: ~40-60 s per batch size, then cached)
+    compile: bool = False
 
 
 @dataclass

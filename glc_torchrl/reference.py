@@ -123,7 +123,14 @@ class ReferenceTrajectory:
 
     def window(self, progress_s_m: torch.Tensor, horizon: int) -> torch.Tensor:
         """The next ``horizon`` waypoints from the first one ahead, [..., horizon, 6]."""
+        return self._window_from(self.first_index_ahead(progress_s_m), horizon)
+
+    def ahead(self, progress_s_m: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``window`` and ``desired_point`` from one search of the first waypoint ahead."""
         start = self.first_index_ahead(progress_s_m)
+        return self._window_from(start, horizon), self.waypoints[start]
+
+    def _window_from(self, start: torch.Tensor, horizon: int) -> torch.Tensor:
         offsets = torch.arange(horizon, device=start.device)
         idx = (start.unsqueeze(-1) + offsets).clamp(max=self.waypoints.shape[0] - 1)
         if idx.numel() > 4096:  # the same rows; index_select is ~4x faster than indexing for many

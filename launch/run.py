@@ -123,7 +123,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
     # the loop's own parts (the policy times itself; the Collector calls it once before the loop)
-    loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s)}
+    loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s), "env_compile_at_start": env.compile_s}
     t_start = time.perf_counter()
     with _SignalGuard() as guard:
         try:
@@ -154,6 +154,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
             if mcap is not None:
                 mcap.close()
         wall_s = time.perf_counter() - t_start
+        loop_s["env_compile"] = env.compile_s - loop_s["env_compile_at_start"]
         results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, loop_s)
     if error is not None:
         raise error
@@ -352,14 +353,18 @@ def _results(cfg, env, trace, policy, wall_s: float, interrupted: bool, referenc
 
 def _loop_timing(policy, wall_s: float, loop_s: dict) -> dict:
     """Where the loop's wall time went, in s: the policy's calls, the online learners' updates, the
-    recorder (trace, MCAP) and the rest: the env step and what drives it (Collector or OneFrameDriver); per env step in ms."""
+    recorder (trace, MCAP) and the rest: the env step and what drives it (Collector or OneFrameDriver),
+    of which ``env_compile_s`` compiling the env's step (``env.compile``, the first step of a
+    process); per env step in ms, the env's compiling left out (it is paid once per process)."""
     in_loop = policy.times_s[int(loop_s["first_policy_call"]):]
     calls, policy_s = len(in_loop), float(sum(in_loop))
     rest_s = wall_s - policy_s - loop_s["update"] - loop_s["record"]
+    env_compile_s = float(loop_s.get("env_compile", 0.0))
     per = (lambda v: 1e3 * v / calls) if calls else (lambda v: None)  # noqa: E731
     return {"policy_s": policy_s, "learner_update_s": loop_s["update"], "recorder_s": loop_s["record"],
-            "env_and_driver_s": rest_s, "env_and_driver_ms_per_step": per(rest_s),
-            "outside_controller_ms_per_step": per(rest_s + loop_s["record"])}
+            "env_and_driver_s": rest_s, "env_compile_s": env_compile_s,
+            "env_and_driver_ms_per_step": per(rest_s - env_compile_s),
+            "outside_controller_ms_per_step": per(rest_s - env_compile_s + loop_s["record"])}
 
 
 def _write_row_cells(cfg, out: Path, env, recorder, policy, wall_s, interrupt, error, world, results, loop_s: dict) -> dict:

@@ -81,6 +81,20 @@ def test_non_finite_state_terminates_with_reason(stadium_track):
     assert reasons[0, 0] != NON_FINITE
 
 
+def test_params_are_a_state_key_carried_by_step_mdp(stadium_track):
+    """The parameters are read by a step, not written into "next": step_mdp carries them to the next
+    root; stepping "next" itself is refused with an error that says what to step."""
+    env = _env(stadium_track, "kinematic", 2, perturb=["none", "D1"])
+    policy = compose(make_stanley(), make_pid())
+    td = policy(env.reset())
+    out = env.step(td)
+    assert "params" not in out["next"].keys()
+    root = step_mdp(out)
+    assert (root["params"] == td["params"]).all()
+    with pytest.raises(KeyError, match="no 'params'.*step_mdp"):
+        env.step(policy(out["next"].clone()))
+
+
 def test_off_track_terminates(stadium_track):
     env = _env(stadium_track, "kinematic", 1)
     td = env.reset()
@@ -89,11 +103,12 @@ def test_off_track_terminates(stadium_track):
         td.update({"steer_cmd_rad": torch.tensor([0.15], dtype=torch.float64),
                    "throttle": torch.tensor([0.3], dtype=torch.float64),
                    "brake": torch.tensor([0.0], dtype=torch.float64)})
-        nxt = env.step(td)["next"]
+        stepped = env.step(td)
+        nxt = stepped["next"]
         if nxt["done"].any():
             reason = int(nxt["terminated_reason"][0])
             break
-        td = nxt
+        td = step_mdp(stepped)
     assert reason == OFF_TRACK
 
 
@@ -122,28 +137,42 @@ def test_rows_on_two_tracks_equal_their_own_envs(stadium_track):
         TrackEnv(tracks, refs, make_plant("dynamic"), params, row_track=[0, 2, 0])
 
 
-@pytest.mark.slow  # compiles (~20 s)
-def test_compiled_observation_equals_eager(stadium_track):
-    """env.compile: the observation's geometry through torch.compile drives the same lap as eagerly
-    (to the rounding rule: another code path), with an observation perturbation measured twice."""
+@pytest.mark.slow  # compiles (~40-60 s each)
+@pytest.mark.parametrize("plant,perturb,two_tracks", [("dynamic", "pose_noise", False),
+                                                      ("kinematic", ["none", "D1"], True),
+                                                      ("dynamic", ["D2", "D1"], True)])
+def test_compiled_step_equals_eager(stadium_track, plant, perturb, two_tracks):
+    """env.compile: the plant's step, the observation and the termination as one compiled graph
+    drive the same lap as eagerly (to the rounding rule: another code path), with an observation
+    perturbation measured twice, an action and a dynamics channel, and rows on two tracks."""
+    from conftest import stadium_arrays
     from glc_torchrl.compiling import cxx_on_path
+    from glc_torchrl.tracks import Track
     from numerics import assert_close_across_paths
 
     if not cxx_on_path():
         pytest.skip("no C++ compiler for torch.compile")
+    tracks, rows = stadium_track, None
+    if two_tracks:
+        xy, heading, kappa, length = stadium_arrays(straight_m=80.0, radius_m=25.0)
+        w = np.full(len(heading), 5.0)
+        tracks, rows = [stadium_track, Track.from_arrays("small", xy, heading, kappa, w, w, length_m=length,
+                                                         source="test:small")], [0, 1]
     runs = []
     for compiled in (False, True):
-        env = _env(stadium_track, "dynamic", 2, perturb="pose_noise", compile_observation=compiled)
+        refs = [build_reference(t) for t in tracks] if two_tracks else build_reference(tracks)
+        env = TrackEnv(tracks, refs, make_plant(plant), make_perturbed_params(get_vehicle("tesla_model3"), perturb, 2),
+                       seed=0, row_track=rows, compile_observation=compiled)
         policy = compose(make_stanley(), make_pid())
         td = policy(env.reset())
         tds = []
         for _ in range(40):
             out = env.step(td)
-            tds.append(out["next"].exclude("params"))
+            tds.append(out["next"].clone())
             td = policy(step_mdp(out))
         runs.append(torch.stack(tds))
         if compiled:
-            assert env._measure.failed is None and env._measure.compile_s is not None
+            assert env._fused.failed is None and env._fused.compile_s is not None
     for key in runs[0].keys(True, True):
         a, b = runs[0].get(key), runs[1].get(key)
         if a.is_floating_point():

@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from torchrl.envs.utils import step_mdp
 from hydra import compose, initialize_config_dir
 
 import glc_torchrl.config  # noqa: F401
@@ -52,9 +53,8 @@ def _open_loop(env, steer, steps, throttle=0.3):
     for k in range(steps):
         td.update({"steer_cmd_rad": steer(k).to(F64).expand(B).clone(), "throttle": torch.full((B,), throttle, dtype=F64),
                    "brake": torch.zeros(B, dtype=F64)})
-        nxt = env.step(td)["next"]
-        out.append(nxt.clone())
-        td = nxt
+        td = step_mdp(env.step(td))  # the next observation, with the params it carries
+        out.append(td.clone())
     return torch.stack(out, dim=1)
 
 

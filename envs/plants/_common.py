@@ -89,6 +89,12 @@ def euler_tensor(f, s, h):
     return torch.add(s, f(s), alpha=h)
 
 
+def batched(core, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tensor, dt_s: float, n_sub: int) -> torch.Tensor:
+    """A plant's batched torch step ``core(state [n, B], action [3, B], pmat, dt_s, n_sub)`` on
+    ``[B, n]`` tensors: component-major inside, so each component is a contiguous row (``rk4_tensor``)."""
+    return core(state.t().contiguous(), action.t().contiguous(), pmat, float(dt_s), n_sub).t().contiguous()
+
+
 def params_matrix(params, keys: Sequence[str], dtype: torch.dtype) -> torch.Tensor:
     """``[len(keys), B]``: the parameters a step needs, pulled out of the TensorDict once per step
     (component-major, so each parameter is a contiguous row)."""

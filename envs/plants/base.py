@@ -37,12 +37,17 @@ class Plant:
     name: str = "plant"
     state_dim: int = 0
     state_names: tuple[str, ...] = ()
-    #: Keys of the parameter TensorDict the plant reads; a ``dynamics`` perturbation that edits
-    #: none of them would do nothing, and is refused (``envs.perturbations.check_applies``).
+    #: Keys of the parameter TensorDict the plant reads (``step`` and ``observe``); a ``dynamics``
+    #: perturbation that edits none of them would do nothing, and is refused
+    #: (``envs.perturbations.check_applies``).
     param_keys: tuple[str, ...] = ()
     #: True: ``TrackEnv`` calls ``step(..., observation=td)`` with the observation at step k (a
     #: learned model whose inputs are in track coordinates, ``envs.plants.gvm.GVMPlant``).
     needs_observation: bool = False
+    #: True: ``step_tensors`` is the step as pure torch ops on ``[B, ...]`` tensors (no python-float
+    #: path, no host sync), so ``TrackEnv(compile_observation=True)`` traces it with the observation
+    #: into one compiled graph.
+    traceable: bool = False
 
     def initial_state(self, pose: torch.Tensor, speed_m_s: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         """State ``[B, n]`` of cars at ``pose [B, 3]`` = (x_m, y_m, heading_rad) at CW, moving
@@ -53,6 +58,11 @@ class Plant:
         """Advance ``state [B, n]`` by ``dt_s`` seconds under ``action [B, 3]`` = (steer_cmd_rad,
         throttle, brake), held over the step. Returns the next state ``[B, n]``."""
         raise NotImplementedError
+
+    def step_tensors(self, state: torch.Tensor, action: torch.Tensor, params, dt_s: float) -> torch.Tensor:
+        """``step`` on the batched torch path only (``traceable`` plants); ``params`` maps at least
+        ``param_keys`` to ``[B]`` tensors (a TensorDict or a dict)."""
+        raise NotImplementedError(f"{type(self).__name__} has no traceable step")
 
     def observe(self, state: torch.Tensor, params: TensorDictBase) -> dict[str, torch.Tensor]:
         """``OBS_KEYS`` -> ``[B]`` tensors: pose at CW, speed of CW, yaw rate, applied road-wheel angle."""

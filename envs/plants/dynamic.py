@@ -129,6 +129,7 @@ class DynamicPlant(Plant):
 
     name = "dynamic"
     param_keys = _KEYS
+    traceable = True
     state_dim = 7
     state_names = ("x_m", "y_m", "yaw_rad", "vx_m_s", "vy_m_s", "yaw_rate_rad_s", "steer_rad")
 
@@ -157,8 +158,12 @@ class DynamicPlant(Plant):
         action = action.to(state.dtype).expand(state.shape[0], 3)
         if C.use_math_path(state, self.compiled):
             return C.run_rows(lambda s, a, p: _step_row(s, a, p, float(dt_s), n), state, action, pmat)
-        # component-major inside: rows are contiguous (see _common.rk4_tensor)
-        return self._core(state.t().contiguous(), action.t().contiguous(), pmat, float(dt_s), n).t().contiguous()
+        return C.batched(self._core, state, action, pmat, dt_s, n)
+
+    def step_tensors(self, state, action, params, dt_s):
+        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
+        pmat = C.params_matrix(params, _KEYS, state.dtype)
+        return C.batched(self._torch_core, state, action.to(state.dtype).expand(state.shape[0], 3), pmat, dt_s, n)
 
     def observe(self, state, params):
         d = self._cw_offset(params, state.dtype)

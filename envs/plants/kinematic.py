@@ -63,6 +63,7 @@ class KinematicPlant(Plant):
 
     name = "kinematic"
     param_keys = _KEYS
+    traceable = True
     state_dim = 5
     state_names = ("x_m", "y_m", "heading_rad", "speed_m_s", "steer_rad")
 
@@ -95,8 +96,12 @@ class KinematicPlant(Plant):
                 return [*s4, steer]
 
             return C.run_rows(row, state, action, pmat)
-        # component-major inside: rows are contiguous (see _common.rk4_tensor)
-        return self._core(state.t().contiguous(), action.t().contiguous(), pmat, float(dt_s), n).t().contiguous()
+        return C.batched(self._core, state, action, pmat, dt_s, n)
+
+    def step_tensors(self, state, action, params, dt_s):
+        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
+        pmat = C.params_matrix(params, _KEYS, state.dtype)
+        return C.batched(self._torch_core, state, action.to(state.dtype).expand(state.shape[0], 3), pmat, dt_s, n)
 
     def observe(self, state, params):
         x, y, th, v, z = state.t().contiguous().unbind(0)  # contiguous rows: fast trig
