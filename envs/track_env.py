@@ -115,6 +115,11 @@ class TrackEnv(EnvBase):
             3 * slowest * self.laps / self.dt_s) + 100
         self.initial_speed_m_s = initial_speed_m_s
         self.start_s_m = float(start_s_m)
+        # the episode's limits as tensors: a compiled step takes them as inputs, so another max_steps,
+        # start or margin reuses the compiled graph (python numbers would be baked into it)
+        self._lap_end_m = self.start_s_m + self.laps * self.lap_length_m
+        self._max_steps = torch.tensor(self.max_steps, dtype=torch.int64, device=device)
+        self._off_track_margin_m = torch.tensor(self.off_track_margin_m, dtype=self.dtype, device=device)
         self._memory_template = self._initial_memory(self.default_params)
         # (not ``compile``: EnvBase takes that keyword for torch.compile of the whole step_and_maybe_reset)
         self.observation_compiled = bool(compile_observation)
@@ -315,13 +320,13 @@ class TrackEnv(EnvBase):
     def _termination(self, progress, true, finite, steps) -> dict:
         """Lap done, off track (|d| past the half width on its side plus the margin), non-finite,
         truncated; the ``terminated_reason`` code and the reward -d^2."""
-        lap_done = progress >= self.start_s_m + self.laps * self.lap_length_m
+        lap_done = progress >= self._lap_end_m
         d = true["lateral_error_m"]
         half_width = torch.where(d >= 0, true["width_left_m"], true["width_right_m"])
-        off_track = d.abs() > half_width + self.off_track_margin_m
+        off_track = d.abs() > half_width + self._off_track_margin_m
         non_finite = ~finite
         terminated = lap_done | off_track | non_finite
-        truncated = (steps >= self.max_steps) & ~terminated
+        truncated = (steps >= self._max_steps) & ~terminated
         reason = torch.where(truncated, MAX_STEPS, torch.zeros_like(steps) + RUNNING)
         reason = torch.where(lap_done, LAP_COMPLETED, reason)
         reason = torch.where(off_track, OFF_TRACK, reason)
