@@ -104,6 +104,8 @@ class TrackEnv(EnvBase):
         self.default_params = params.clone().to(self.device)
         #: the perturbation kinds of this env's rows (``params["perturb"]``), in the order they act
         self.perturbations = kinds_in(self.default_params)
+        self._dynamics_kinds = [c for c in self.perturbations if c.channel == "dynamics"]
+        self._observation_kinds = [c for c in self.perturbations if c.channel == "observation"]
         self.dt_s = float(dt_s)
         self.horizon = int(horizon)
         self.off_track_margin_m = float(off_track_margin_m)
@@ -241,13 +243,12 @@ class TrackEnv(EnvBase):
         # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
         progress = s0.clone()
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
-        out = self._observe(state, params, progress, zeros, steps, zeros, prev_s=s0)
-        out.set("params", params)
-        memory = self._initial_memory(params)
-        if memory is not None:
-            out.set("perturb_memory", memory)
         no = torch.zeros(B, dtype=torch.bool, device=self.device)
-        out.update(self._done_entries(no, no))
+        start_end = {"reason": torch.zeros(B, dtype=torch.int64, device=self.device), "lap_done": no,
+                     "terminated": no, "truncated": no}
+        out = self._observe(state, params, progress, zeros, steps, zeros, start_end, self._initial_memory(params),
+                            prev_s=s0)
+        out.set("params", params)
         return out
 
     # ------------------------------------------------------------------ step
@@ -267,7 +268,7 @@ class TrackEnv(EnvBase):
         steer, memory = self._act(steer_cmd, params, t_now, td.get("perturb_memory", None))
         action = torch.stack([steer, throttle, brake], dim=-1)
         plant_params = self._plant_params(params, t_now)
-        obs_params = self._plant_params(params, steps.to(self.dtype) * self.dt_s)  # at the observation's time
+        obs_params = self._observed_params(params, steps)
         body = self._body(params)
         prev_s = td.get(("truth", "frenet_s_m"))
         progress_prev = td.get("progress_s_m")
@@ -286,15 +287,8 @@ class TrackEnv(EnvBase):
             o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
                                                               self._measure)
             end = self._termination(progress, true, finite, steps)
-        obs = self._assemble(new_state, o, true, progress, ahead, params, td.get("t_s") + self.dt_s, steps,
-                             steer_cmd, body)
-        obs.set("terminated_reason", end["reason"])
-        obs.set("lap_completed", end["lap_done"].unsqueeze(-1))
-        obs.set("reward", end["reward"])
-        obs.update(self._done_entries(end["terminated"], end["truncated"]))
-        if memory is not None:
-            obs.set("perturb_memory", memory)
-        return obs
+        return self._assemble(new_state, o, true, progress, ahead, params, td.get("t_s") + self.dt_s, steps,
+                              steer_cmd, body, end, memory)
 
     def _transition_math(self, state, action, plant_params, obs_params, wheelbase, track_front, track_rear,
                          progress_prev, prev_s, steps):
@@ -370,9 +364,13 @@ class TrackEnv(EnvBase):
             return steer_cmd, None
         return steer_cmd, TensorDict(new_memory, batch_size=params.batch_size, device=self.device)
 
+    def _observed_params(self, params, steps):
+        """The plant's parameters at the observation's time, step ``steps`` times t_s."""
+        return self._plant_params(params, steps.to(self.dtype) * self.dt_s) if self._dynamics_kinds else params
+
     def _plant_params(self, params, t_s):
         """Dynamics channel: the parameters the plant sees at ``t_s`` (the controller keeps ``params``)."""
-        kinds = [c for c in self.perturbations if c.channel == "dynamics"]
+        kinds = self._dynamics_kinds
         if not kinds:
             return params
         plant_params = params.clone()
@@ -489,27 +487,30 @@ class TrackEnv(EnvBase):
         progress = progress_prev + ds
         return o, true, progress, self._reference_ahead(progress)
 
-    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, *, prev_s):
+    def _observe(self, state, params, progress_prev, t, steps, steer_cmd, end, memory, *, prev_s):
         """The observation of cars in plant ``state`` (reset's; a step runs the same parts)."""
-        obs_params = self._plant_params(params, steps.to(self.dtype) * self.dt_s)
+        obs_params = self._observed_params(params, steps)
         body = self._body(params)
         o, true, progress, ahead = self._true_observation(state, obs_params, body, progress_prev, prev_s,
                                                           self._measure)
-        return self._assemble(state, o, true, progress, ahead, params, t, steps, steer_cmd, body)
+        return self._assemble(state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end, memory)
 
-    def _assemble(self, state, o, true, progress, ahead, params, t, steps, steer_cmd, body) -> TensorDictBase:
+    def _assemble(self, state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end,
+                  memory) -> TensorDictBase:
         """Everything a controller sees: the true observation, or where an observation perturbation
-        acts, the one computed from the measured pose and speed; the true values under ``truth``."""
-        B = self.batch_size[0]
-        t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
-        seen, weights = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}, {}
-        measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
-        for c in self.perturbations:
-            p = self._kind_params(params, c.kind)
-            weights[c.kind] = weight(p, t_perturb)
-            if c.channel == "observation":
-                measured = c.apply(measured, p, weights[c.kind], self._generator)
-        if any(c.channel == "observation" for c in self.perturbations):
+        acts, the one computed from the measured pose and speed; the true values under ``truth``;
+        the termination entries of ``end`` (``_termination``) and the action kinds' ``memory``."""
+        seen = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
+        weights = {}
+        if self.perturbations:
+            t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
+            measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
+            for c in self.perturbations:
+                p = self._kind_params(params, c.kind)
+                weights[c.kind] = weight(p, t_perturb)
+                if c.channel == "observation":
+                    measured = c.apply(measured, p, weights[c.kind], self._generator)
+        if self._observation_kinds:
             seen = self._measure(measured["x_m"], measured["y_m"], measured["heading_rad"], measured["speed_m_s"],
                                  o["steer_rad"], *body, true["frenet_s_m"])
             for k in ("width_left_m", "width_right_m"):
@@ -524,11 +525,16 @@ class TrackEnv(EnvBase):
             "progress_s_m": progress,
             "t_s": t,
             "step_count": steps,
-            "terminated_reason": torch.zeros(B, dtype=torch.int64, device=self.device),
-            "lap_completed": torch.zeros(B, 1, dtype=torch.bool, device=self.device),
+            "terminated_reason": end["reason"],
+            "lap_completed": end["lap_done"].unsqueeze(-1),
             "plant_state": state,
             "truth": TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device),
+            **self._done_entries(end["terminated"], end["truncated"]),
         }
+        if "reward" in end:
+            data["reward"] = end["reward"]
         if weights:
             data["perturb_weight"] = TensorDict(weights, batch_size=self.batch_size, device=self.device)
+        if memory is not None:
+            data["perturb_memory"] = memory
         return TensorDict(data, batch_size=self.batch_size, device=self.device)
