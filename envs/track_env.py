@@ -504,13 +504,11 @@ class TrackEnv(EnvBase):
         weights = {}
         if self.perturbations:
             t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
-            measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
-            for c in self.perturbations:
-                p = self._kind_params(params, c.kind)
-                weights[c.kind] = weight(p, t_perturb)
-                if c.channel == "observation":
-                    measured = c.apply(measured, p, weights[c.kind], self._generator)
+            weights = {c.kind: weight(self._kind_params(params, c.kind), t_perturb) for c in self.perturbations}
         if self._observation_kinds:
+            measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
+            for c in self._observation_kinds:
+                measured = c.apply(measured, self._kind_params(params, c.kind), weights[c.kind], self._generator)
             seen = self._measure(measured["x_m"], measured["y_m"], measured["heading_rad"], measured["speed_m_s"],
                                  o["steer_rad"], *body, true["frenet_s_m"])
             for k in ("width_left_m", "width_right_m"):

@@ -123,7 +123,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
     # the loop's own parts (the policy times itself; the Collector calls it once before the loop)
-    loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s), "env_compile_at_start": env.compile_s}
+    loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s)}
+    env_compile_before_s = env.compile_s  # the env's compiling in the loop is reported apart
     t_start = time.perf_counter()
     with _SignalGuard() as guard:
         try:
@@ -154,7 +155,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
             if mcap is not None:
                 mcap.close()
         wall_s = time.perf_counter() - t_start
-        loop_s["env_compile"] = env.compile_s - loop_s["env_compile_at_start"]
+        loop_s["env_compile"] = env.compile_s - env_compile_before_s
         results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, loop_s)
     if error is not None:
         raise error

@@ -15,6 +15,8 @@ from typing import Callable, Sequence
 
 import torch
 
+from envs.plants.base import Plant
+
 
 def _clamp_f(x: float, lo: float, hi: float) -> float:
     # NaN passes through (comparisons are False), as torch.clamp does
@@ -89,12 +91,6 @@ def euler_tensor(f, s, h):
     return torch.add(s, f(s), alpha=h)
 
 
-def batched(core, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tensor, dt_s: float, n_sub: int) -> torch.Tensor:
-    """A plant's batched torch step ``core(state [n, B], action [3, B], pmat, dt_s, n_sub)`` on
-    ``[B, n]`` tensors: component-major inside, so each component is a contiguous row (``rk4_tensor``)."""
-    return core(state.t().contiguous(), action.t().contiguous(), pmat, float(dt_s), n_sub).t().contiguous()
-
-
 def params_matrix(params, keys: Sequence[str], dtype: torch.dtype) -> torch.Tensor:
     """``[len(keys), B]``: the parameters a step needs, pulled out of the TensorDict once per step
     (component-major, so each parameter is a contiguous row)."""
@@ -127,3 +123,44 @@ def use_math_path(state: torch.Tensor, compiled: bool = False) -> bool:
     measured 0.10 ms per dynamic step against 0.15 ms for the compiled kernel and ~2 ms eager torch."""
     return (state.shape[0] <= MATH_PATH_MAX_B and state.device.type == "cpu"
             and not (torch.is_grad_enabled() and state.requires_grad))
+
+
+class TorchPlant(Plant):
+    """A plant whose step is written once over ``ops``: ``_torch_core(state [n, B], action [3, B],
+    pmat [k, B], dt_s, n_sub)`` on tensors (component-major, see ``rk4_tensor``) and ``_row(s, a, p,
+    dt_s, n_sub)`` on python floats for a handful of cars (``use_math_path``); ``pmat`` rows are
+    ``param_keys``, ``n_sub`` from ``substeps`` / ``max_substep_s``. Its ``step_tensors`` is the
+    tensor path alone (``traceable``)."""
+
+    traceable = True
+
+    def __init__(self, substeps: int, max_substep_s: float, compile: bool | None):
+        self.substeps = int(substeps)
+        self.max_substep_s = float(max_substep_s)
+        self.compiled = compile_requested(compile)
+        self._core = torch.compile(self._torch_core, dynamic=False) if self.compiled else self._torch_core
+
+    def _torch_core(self, state, action, pmat, dt_s: float, n_sub: int):
+        raise NotImplementedError
+
+    def _row(self, s, a, p, dt_s: float, n_sub: int) -> list:
+        raise NotImplementedError
+
+    def step(self, state, action, params, dt_s):
+        n, pmat, action = self._inputs(state, action, params, dt_s)
+        if use_math_path(state, self.compiled):
+            return run_rows(lambda s, a, p: self._row(s, a, p, float(dt_s), n), state, action, pmat)
+        return self._batched(self._core, state, action, pmat, dt_s, n)
+
+    def step_tensors(self, state, action, params, dt_s):
+        n, pmat, action = self._inputs(state, action, params, dt_s)
+        return self._batched(self._torch_core, state, action, pmat, dt_s, n)
+
+    def _inputs(self, state, action, params, dt_s):
+        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
+        return n, params_matrix(params, self.param_keys, state.dtype), action.to(state.dtype).expand(state.shape[0], 3)
+
+    @staticmethod
+    def _batched(core, state, action, pmat, dt_s, n_sub):
+        # component-major inside: each component a contiguous row (see rk4_tensor)
+        return core(state.t().contiguous(), action.t().contiguous(), pmat, float(dt_s), n_sub).t().contiguous()

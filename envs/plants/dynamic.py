@@ -42,7 +42,6 @@ from __future__ import annotations
 import torch
 
 from envs.plants import _common as C
-from envs.plants.base import Plant
 from glc_torchrl.models.bicycle import RHO_AIR_KG_M3, throttle_to_accel
 
 __all__ = ["DynamicPlant", "V_BLEND_M_S", "V_BLEND_WIDTH_M_S", "V_SLIP_MIN_M_S", "TAU_KINEMATIC_S"]
@@ -118,7 +117,7 @@ def _derivative(ops, x, y, psi, vx, vy, r, steer, cs, sn, tn, k):
     return (vxp * c - vy * s, vxp * s + vy * c, r, vx_dot, vy_dot, r_dot)
 
 
-class DynamicPlant(Plant):
+class DynamicPlant(C.TorchPlant):
     """Dynamic single-track plant; see the module docstring.
 
     Args:
@@ -129,15 +128,11 @@ class DynamicPlant(Plant):
 
     name = "dynamic"
     param_keys = _KEYS
-    traceable = True
     state_dim = 7
     state_names = ("x_m", "y_m", "yaw_rad", "vx_m_s", "vy_m_s", "yaw_rate_rad_s", "steer_rad")
 
     def __init__(self, substeps: int = 0, max_substep_s: float = 0.025, compile: bool | None = None):
-        self.substeps = int(substeps)
-        self.max_substep_s = float(max_substep_s)
-        self.compiled = C.compile_requested(compile)
-        self._core = torch.compile(self._torch_core, dynamic=False) if self.compiled else self._torch_core
+        super().__init__(substeps, max_substep_s, compile)
 
     @staticmethod
     def _cw_offset(params, dtype):
@@ -152,18 +147,8 @@ class DynamicPlant(Plant):
         return torch.stack([pose[:, 0] - d * torch.cos(psi), pose[:, 1] - d * torch.sin(psi), psi, speed_m_s,
                             z, z, z], dim=-1)
 
-    def step(self, state, action, params, dt_s):
-        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
-        pmat = C.params_matrix(params, _KEYS, state.dtype)
-        action = action.to(state.dtype).expand(state.shape[0], 3)
-        if C.use_math_path(state, self.compiled):
-            return C.run_rows(lambda s, a, p: _step_row(s, a, p, float(dt_s), n), state, action, pmat)
-        return C.batched(self._core, state, action, pmat, dt_s, n)
-
-    def step_tensors(self, state, action, params, dt_s):
-        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
-        pmat = C.params_matrix(params, _KEYS, state.dtype)
-        return C.batched(self._torch_core, state, action.to(state.dtype).expand(state.shape[0], 3), pmat, dt_s, n)
+    def _row(self, s, a, p, dt_s, n_sub):
+        return _step_row(s, a, p, dt_s, n_sub)
 
     def observe(self, state, params):
         d = self._cw_offset(params, state.dtype)

@@ -17,7 +17,6 @@ from __future__ import annotations
 import torch
 
 from envs.plants import _common as C
-from envs.plants.base import Plant
 from glc_torchrl.models.bicycle import kinematic_bicycle_rhs
 
 __all__ = ["KinematicPlant"]
@@ -51,7 +50,7 @@ def _step_generic(ops, s4, steer, cmd_raw, throttle, brake, p, dt_s, n_sub, rk4,
     return s4, steer
 
 
-class KinematicPlant(Plant):
+class KinematicPlant(C.TorchPlant):
     """Eq. (1) with actuator; see the module docstring.
 
     Args:
@@ -63,7 +62,6 @@ class KinematicPlant(Plant):
 
     name = "kinematic"
     param_keys = _KEYS
-    traceable = True
     state_dim = 5
     state_names = ("x_m", "y_m", "heading_rad", "speed_m_s", "steer_rad")
 
@@ -72,36 +70,18 @@ class KinematicPlant(Plant):
         if integrator not in ("rk4", "euler"):
             raise ValueError(f"integrator must be 'rk4' or 'euler', got {integrator!r}")
         self.integrator = integrator
-        self.substeps = int(substeps)
-        self.max_substep_s = float(max_substep_s)
-        self.compiled = C.compile_requested(compile)
-        self._core = torch.compile(self._torch_core, dynamic=False) if self.compiled else self._torch_core
+        super().__init__(substeps, max_substep_s, compile)
 
     # -- interface ---------------------------------------------------------------------------------
     def initial_state(self, pose, speed_m_s, params):
         z = torch.zeros_like(speed_m_s)
         return torch.stack([pose[:, 0], pose[:, 1], pose[:, 2], speed_m_s, z], dim=-1)
 
-    def step(self, state, action, params, dt_s):
-        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
-        pmat = C.params_matrix(params, _KEYS, state.dtype)
-        action = action.to(state.dtype).expand(state.shape[0], 3)
-        if C.use_math_path(state, self.compiled):
-            rk4 = self.integrator == "rk4"
-
-            def row(s, a, p):
-                thr = C._clamp_f(a[1], 0.0, 1.0)
-                brk = C._clamp_f(a[2], 0.0, 1.0)
-                s4, steer = _step_generic(C.MATH, s[:4], s[4], a[0], thr, brk, p, dt_s, n, rk4, False)
-                return [*s4, steer]
-
-            return C.run_rows(row, state, action, pmat)
-        return C.batched(self._core, state, action, pmat, dt_s, n)
-
-    def step_tensors(self, state, action, params, dt_s):
-        n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)
-        pmat = C.params_matrix(params, _KEYS, state.dtype)
-        return C.batched(self._torch_core, state, action.to(state.dtype).expand(state.shape[0], 3), pmat, dt_s, n)
+    def _row(self, s, a, p, dt_s, n_sub):
+        thr = C._clamp_f(a[1], 0.0, 1.0)
+        brk = C._clamp_f(a[2], 0.0, 1.0)
+        s4, steer = _step_generic(C.MATH, s[:4], s[4], a[0], thr, brk, p, dt_s, n_sub, self.integrator == "rk4", False)
+        return [*s4, steer]
 
     def observe(self, state, params):
         x, y, th, v, z = state.t().contiguous().unbind(0)  # contiguous rows: fast trig
