@@ -106,6 +106,7 @@ class TrackEnv(EnvBase):
         self.perturbations = kinds_in(self.default_params)
         self._dynamics_kinds = [c for c in self.perturbations if c.channel == "dynamics"]
         self._observation_kinds = [c for c in self.perturbations if c.channel == "observation"]
+        self._action_kinds = [c for c in self.perturbations if c.channel == "action"]
         self.dt_s = float(dt_s)
         self.horizon = int(horizon)
         self.off_track_margin_m = float(off_track_margin_m)
@@ -259,26 +260,25 @@ class TrackEnv(EnvBase):
                            "not write into 'next'); step the root that torchrl.envs.utils.step_mdp makes of the "
                            "last step, not td['next']")
         state = td.get("plant_state")
-        steps = td.get("step_count") + 1
-        steer_cmd = td.get("steer_cmd_rad").to(self.dtype).clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
-        throttle = td.get("throttle").to(self.dtype).clamp(0.0, 1.0)
-        brake = td.get("brake").to(self.dtype).clamp(0.0, 1.0)
-        # the perturbations' clock: whole steps times t_s (an onset at k t_s acts from step k exactly)
-        t_now = (steps - 1).to(self.dtype) * self.dt_s
-        steer, memory = self._act(steer_cmd, params, t_now, td.get("perturb_memory", None))
-        action = torch.stack([steer, throttle, brake], dim=-1)
-        plant_params = self._plant_params(params, t_now)
-        obs_params = self._observed_params(params, steps)
+        step_count = td.get("step_count")
+        # one [B, 3] command: [B] entries from a policy may be views of any stride, a new stride recompiles
+        command = torch.stack([td.get("steer_cmd_rad"), td.get("throttle"), td.get("brake")], dim=-1)
+        kind_p = {c.kind: dict(self._kind_params(params, c.kind).items()) for c in self.perturbations}
+        memory = self._memory_dicts(td.get("perturb_memory", None))
+        # the dynamics channel: the plant's parameters at the step's time and at the observation's
+        plant_params = self._plant_params(params, step_count.to(self.dtype) * self.dt_s)
+        obs_params = self._observed_params(params, step_count + 1)
         body = self._body(params)
         prev_s = td.get(("truth", "frenet_s_m"))
         progress_prev = td.get("progress_s_m")
+        t_prev = td.get("t_s")
         if self._fused is not None:
-            # state and action flat: a [1, n] tensor's first stride varies (n or 1), and each new stride recompiles
             plant_inputs = self._plant_inputs(plant_params)
             obs_inputs = plant_inputs if obs_params is plant_params else self._plant_inputs(obs_params)
-            new_state, o, true, progress, ahead, end = self._fused(
-                state.reshape(-1), action.reshape(-1), plant_inputs, obs_inputs, *body, progress_prev, prev_s, steps)
+            out = self._fused(state.reshape(-1), command.reshape(-1), step_count, t_prev, kind_p, memory,
+                              plant_inputs, obs_inputs, *body, progress_prev, prev_s)
         else:
+            steps, steer_cmd, action, new_memory = self._action_math(command, step_count, kind_p, memory)
             if self.plant.needs_observation:
                 new_state = self.plant.step(state, action, plant_params, self.dt_s, observation=td)
             else:
@@ -287,23 +287,29 @@ class TrackEnv(EnvBase):
             o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
                                                               self._measure)
             end = self._termination(progress, true, finite, steps)
-        return self._assemble(new_state, o, true, progress, ahead, params, td.get("t_s") + self.dt_s, steps,
-                              steer_cmd, body, end, memory)
+            out = (new_state, o, true, progress, ahead, end, steer_cmd, steps, t_prev + self.dt_s, new_memory,
+                   self._weights(kind_p, steps))
+        new_state, o, true, progress, ahead, end, steer_cmd, steps, t, new_memory, weights = out
+        return self._assemble(new_state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end,
+                              self._memory_td(new_memory), weights)
 
-    def _transition_math(self, state, action, plant_params, obs_params, wheelbase, track_front, track_rear,
-                         progress_prev, prev_s, steps):
-        """One step's tensor maths, plant to termination, for a ``traceable`` plant: with
+    def _transition_math(self, state, command, step_count, t_prev, kind_p, memory, plant_inputs, obs_inputs,
+                         wheelbase, track_front, track_rear, progress_prev, prev_s):
+        """One step's tensor maths, the command to the termination, for a ``traceable`` plant: with
         ``compile_observation`` it runs as one compiled graph (``_fused``). Tensors and dicts of
-        tensors in and out (``state`` and ``action`` flattened), the same functions as the step's
+        tensors in and out (``state`` and ``command`` flattened), the same functions as the step's
         other path."""
         B = self.batch_size[0]
-        state, action = state.view(B, -1), action.view(B, 3)
-        new_state = self.plant.step_tensors(state, action, plant_params, self.dt_s)
+        state = state.view(B, -1)
+        steps, steer_cmd, action, new_memory = self._action_math(command.view(B, 3), step_count, kind_p, memory)
+        new_state = self.plant.step_tensors(state, action, plant_inputs, self.dt_s)
         new_state, finite = self._keep_finite(new_state, state)
         body = (wheelbase, track_front, track_rear)
-        o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
-                                                          self._measure_math)
-        return new_state, o, true, progress, ahead, self._termination(progress, true, finite, steps)
+        o, true, progress, ahead = self._true_observation(new_state, obs_inputs, body, progress_prev,
+                                                          prev_s, self._measure_math)
+        end = self._termination(progress, true, finite, steps)
+        return (new_state, o, true, progress, ahead, end, steer_cmd, steps, t_prev + self.dt_s, new_memory,
+                self._weights(kind_p, steps))
 
     def _keep_finite(self, new_state, state):
         # A non-finite plant state ends the episode; its rows keep the last finite state so the
@@ -349,20 +355,50 @@ class TrackEnv(EnvBase):
                                     "delay) than the env was built for; build the env with those params")
         return out
 
-    def _act(self, steer_cmd, params, t_s, memory):
-        """Action channel: the kinds act on the steering path in their ``order``."""
-        new_memory = {} if memory is not None else None
-        for c in self.perturbations:
-            if c.channel != "action":
-                continue
-            p = self._kind_params(params, c.kind)
-            mem = dict(memory.get(c.kind).items()) if memory is not None and c.kind in memory.keys() else {}
-            steer_cmd, mem = c.apply(steer_cmd, p, weight(p, t_s), mem, self.dt_s)
+    def _action_math(self, command, step_count, kind_p, memory):
+        """The command [B, 3] (steer, throttle, brake) clamped to the action spec's bounds, then the
+        action channel at the step's time, ``step_count`` t_s. Returns the step's number, the clamped
+        steering command, the plant's action [B, 3] and the action kinds' new memory."""
+        command = command.to(self.dtype)
+        steer_cmd = command[:, 0].clamp(-STEER_LIMIT_RAD, STEER_LIMIT_RAD)
+        throttle = command[:, 1].clamp(0.0, 1.0)
+        brake = command[:, 2].clamp(0.0, 1.0)
+        steer, new_memory = self._steer_path(steer_cmd, kind_p, step_count.to(self.dtype) * self.dt_s, memory)
+        return step_count + 1, steer_cmd, torch.stack([steer, throttle, brake], dim=-1), new_memory
+
+    def _steer_path(self, steer_cmd, kind_p, t_s, memory):
+        """Action channel: the kinds act on the steering command in their ``order``. ``kind_p`` and
+        ``memory``: per kind a dict of [B, ...] tensors; returns the passed command and the new memory."""
+        new_memory = {}
+        for c in self._action_kinds:
+            p = kind_p[c.kind]
+            steer_cmd, mem = c.apply(steer_cmd, p, weight(p, t_s), dict(memory.get(c.kind, {})), self.dt_s)
             if mem:
-                new_memory[c.kind] = TensorDict(mem, batch_size=params.batch_size, device=self.device)
-        if new_memory is None:
-            return steer_cmd, None
-        return steer_cmd, TensorDict(new_memory, batch_size=params.batch_size, device=self.device)
+                new_memory[c.kind] = mem
+        return steer_cmd, new_memory
+
+    def _act(self, steer_cmd, params, t_s, memory):
+        """``_steer_path`` on TensorDicts: ``params`` and ``memory`` (None or ``perturb_memory``) in,
+        the passed command and the new ``perturb_memory`` (None without action memory) out."""
+        kind_p = {c.kind: self._kind_params(params, c.kind) for c in self._action_kinds}
+        steer, new_memory = self._steer_path(steer_cmd, kind_p, t_s, self._memory_dicts(memory))
+        return steer, self._memory_td(new_memory)
+
+    @staticmethod
+    def _memory_dicts(memory: TensorDictBase | None) -> dict:
+        return {} if memory is None else {k: dict(memory.get(k).items()) for k in memory.keys()}
+
+    def _memory_td(self, memory: dict) -> TensorDictBase | None:
+        if self._memory_template is None:
+            return None
+        B = self.batch_size
+        return TensorDict({k: TensorDict(v, batch_size=B, device=self.device) for k, v in memory.items()},
+                          batch_size=B, device=self.device)
+
+    def _weights(self, kind_p: dict, steps: torch.Tensor) -> dict:
+        """Per kind its weight w(t) at the observation's time, step ``steps`` times t_s."""
+        t = steps.to(self.dtype) * self.dt_s
+        return {kind: weight(p, t) for kind, p in kind_p.items()}
 
     def _observed_params(self, params, steps):
         """The plant's parameters at the observation's time, step ``steps`` times t_s."""
@@ -496,15 +532,13 @@ class TrackEnv(EnvBase):
         return self._assemble(state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end, memory)
 
     def _assemble(self, state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end,
-                  memory) -> TensorDictBase:
+                  memory, weights: dict | None = None) -> TensorDictBase:
         """Everything a controller sees: the true observation, or where an observation perturbation
         acts, the one computed from the measured pose and speed; the true values under ``truth``;
         the termination entries of ``end`` (``_termination``) and the action kinds' ``memory``."""
         seen = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
-        weights = {}
-        if self.perturbations:
-            t_perturb = steps.to(self.dtype) * self.dt_s  # the perturbations' clock (``_step``)
-            weights = {c.kind: weight(self._kind_params(params, c.kind), t_perturb) for c in self.perturbations}
+        if weights is None:
+            weights = self._weights({c.kind: self._kind_params(params, c.kind) for c in self.perturbations}, steps)
         if self._observation_kinds:
             measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
             for c in self._observation_kinds:

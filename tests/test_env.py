@@ -6,6 +6,8 @@ import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from envs.builders import make_perturbed_params
+from envs.perturbations.actuator_delay import ActuatorDelay
+from envs.perturbations.steer_rate_limit import SteerRateLimit
 from envs.plants import make_plant
 from envs.track_env import LAP_COMPLETED, NON_FINITE, OFF_TRACK, TrackEnv
 from glc_torchrl.controllers import compose, make_pid, make_stanley
@@ -139,12 +141,14 @@ def test_rows_on_two_tracks_equal_their_own_envs(stadium_track):
 
 @pytest.mark.slow  # compiles (~40-60 s each)
 @pytest.mark.parametrize("plant,perturb,two_tracks", [("dynamic", "pose_noise", False),
-                                                      ("kinematic", ["none", "D1"], True),
+                                                      ("kinematic", ["D1", [ActuatorDelay(delay_s=0.15),
+                                                                             SteerRateLimit(rate_rad_s=0.4)]], True),
                                                       ("dynamic", ["D2", "D1"], True)])
 def test_compiled_step_equals_eager(stadium_track, plant, perturb, two_tracks):
     """env.compile: the plant's step, the observation and the termination as one compiled graph
     drive the same lap as eagerly (to the rounding rule: another code path), with an observation
-    perturbation measured twice, an action and a dynamics channel, and rows on two tracks."""
+    perturbation measured twice, the action channel (an offset; a delay and a rate limit, which carry
+    memory through the graph), a dynamics channel, and rows on two tracks."""
     from conftest import stadium_arrays
     from glc_torchrl.compiling import cxx_on_path
     from glc_torchrl.tracks import Track
