@@ -266,8 +266,10 @@ class TrackEnv(EnvBase):
         kind_p = {c.kind: dict(self._kind_params(params, c.kind).items()) for c in self.perturbations}
         memory = self._memory_dicts(td.get("perturb_memory", None))
         # the dynamics channel: the plant's parameters at the step's time and at the observation's
-        plant_params = self._plant_params(params, step_count.to(self.dtype) * self.dt_s)
-        obs_params = self._observed_params(params, step_count + 1)
+        plant_params = obs_params = params
+        if self._dynamics_kinds:
+            plant_params = self._plant_params(params, step_count.to(self.dtype) * self.dt_s)
+            obs_params = self._observed_params(params, step_count + 1)
         body = self._body(params)
         prev_s = td.get(("truth", "frenet_s_m"))
         progress_prev = td.get("progress_s_m")
@@ -278,38 +280,38 @@ class TrackEnv(EnvBase):
             out = self._fused(state.reshape(-1), command.reshape(-1), step_count, t_prev, kind_p, memory,
                               plant_inputs, obs_inputs, *body, progress_prev, prev_s)
         else:
-            steps, steer_cmd, action, new_memory = self._action_math(command, step_count, kind_p, memory)
             if self.plant.needs_observation:
-                new_state = self.plant.step(state, action, plant_params, self.dt_s, observation=td)
+                plant_step = lambda s, a, p: self.plant.step(s, a, p, self.dt_s, observation=td)  # noqa: E731
             else:
-                new_state = self.plant.step(state, action, plant_params, self.dt_s)
-            new_state, finite = self._keep_finite(new_state, state)
-            o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s,
-                                                              self._measure)
-            end = self._termination(progress, true, finite, steps)
-            out = (new_state, o, true, progress, ahead, end, steer_cmd, steps, t_prev + self.dt_s, new_memory,
-                   self._weights(kind_p, steps))
+                plant_step = lambda s, a, p: self.plant.step(s, a, p, self.dt_s)  # noqa: E731
+            out = self._transition(plant_step, self._measure, state, command, step_count, t_prev, kind_p, memory,
+                                   plant_params, obs_params, body, progress_prev, prev_s)
         new_state, o, true, progress, ahead, end, steer_cmd, steps, t, new_memory, weights = out
         return self._assemble(new_state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end,
                               self._memory_td(new_memory), weights)
 
-    def _transition_math(self, state, command, step_count, t_prev, kind_p, memory, plant_inputs, obs_inputs,
-                         wheelbase, track_front, track_rear, progress_prev, prev_s):
-        """One step's tensor maths, the command to the termination, for a ``traceable`` plant: with
-        ``compile_observation`` it runs as one compiled graph (``_fused``). Tensors and dicts of
-        tensors in and out (``state`` and ``command`` flattened), the same functions as the step's
-        other path."""
-        B = self.batch_size[0]
-        state = state.view(B, -1)
-        steps, steer_cmd, action, new_memory = self._action_math(command.view(B, 3), step_count, kind_p, memory)
-        new_state = self.plant.step_tensors(state, action, plant_inputs, self.dt_s)
-        new_state, finite = self._keep_finite(new_state, state)
-        body = (wheelbase, track_front, track_rear)
-        o, true, progress, ahead = self._true_observation(new_state, obs_inputs, body, progress_prev,
-                                                          prev_s, self._measure_math)
+    def _transition(self, plant_step, measure, state, command, step_count, t_prev, kind_p, memory, plant_params,
+                    obs_params, body, progress_prev, prev_s):
+        """One step's tensor maths, the command [B, 3] to the termination: the action channel,
+        ``plant_step(state, action, plant_params)``, the finite check, the true observation
+        (``measure``), the termination and the kinds' weights. Both paths of ``_step`` run it."""
+        steps, steer_cmd, action, new_memory = self._action_math(command, step_count, kind_p, memory)
+        new_state, finite = self._keep_finite(plant_step(state, action, plant_params), state)
+        o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s, measure)
         end = self._termination(progress, true, finite, steps)
         return (new_state, o, true, progress, ahead, end, steer_cmd, steps, t_prev + self.dt_s, new_memory,
                 self._weights(kind_p, steps))
+
+    def _transition_math(self, state, command, step_count, t_prev, kind_p, memory, plant_inputs, obs_inputs,
+                         wheelbase, track_front, track_rear, progress_prev, prev_s):
+        """``_transition`` for a ``traceable`` plant (``plant.step_tensors``, ``_measure_math``), which
+        ``compile_observation`` runs as one compiled graph (``_fused``). Tensors and dicts of tensors in
+        and out, ``state`` and ``command`` flattened."""
+        B = self.batch_size[0]
+        plant_step = lambda s, a, p: self.plant.step_tensors(s, a, p, self.dt_s)  # noqa: E731
+        return self._transition(plant_step, self._measure_math, state.view(B, -1), command.view(B, 3), step_count,
+                                t_prev, kind_p, memory, plant_inputs, obs_inputs, (wheelbase, track_front, track_rear),
+                                progress_prev, prev_s)
 
     def _keep_finite(self, new_state, state):
         # A non-finite plant state ends the episode; its rows keep the last finite state so the
@@ -340,14 +342,11 @@ class TrackEnv(EnvBase):
 
     def _initial_memory(self, params: TensorDictBase) -> TensorDictBase | None:
         mem = {}
-        for c in self.perturbations:
-            if c.channel == "action":
-                m = c.initial_memory(self._kind_params(params, c.kind), self.dt_s)
-                if m:
-                    mem[c.kind] = TensorDict(m, batch_size=params.batch_size, device=self.device)
-        if not mem:
-            return None
-        out = TensorDict(mem, batch_size=params.batch_size, device=self.device)
+        for c in self._action_kinds:
+            m = c.initial_memory(self._kind_params(params, c.kind), self.dt_s)
+            if m:
+                mem[c.kind] = m
+        out = self._memory_td(mem)
         template = getattr(self, "_memory_template", None)
         if template is not None and any(out.get(k).shape != template.get(k).shape
                                         for k in template.keys(True, True)):
@@ -389,7 +388,8 @@ class TrackEnv(EnvBase):
         return {} if memory is None else {k: dict(memory.get(k).items()) for k in memory.keys()}
 
     def _memory_td(self, memory: dict) -> TensorDictBase | None:
-        if self._memory_template is None:
+        """``perturb_memory`` of the action kinds' memory dicts; None without any (no kind keeps one)."""
+        if not memory:
             return None
         B = self.batch_size
         return TensorDict({k: TensorDict(v, batch_size=B, device=self.device) for k, v in memory.items()},
