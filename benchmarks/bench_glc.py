@@ -12,8 +12,8 @@ median and p90 over ``--steps`` steps after a warm-up, of ``OnlineGLCLearner`` +
 
 - eager (``compile=False``; where no C++ compiler is found this is what runs);
 - compiled (``compile=True``, ``controller=glc``'s default where a C++ compiler is found); the first
-  step compiles, its time is printed below the table (a second process reads torch.compile's disk
-  caches and starts faster).
+  step compiles and saves the compiled functions (``$GLC_CACHE_DIR/compiled``, or ``GLC_COMPILE_CACHE``),
+  a second process loads them; that first step's time is printed below the table.
 
 "inference" is the policy call, "update" the learner's ``update`` (both networks' gradients and
 Adam steps, one compiled graph; reading the batch included), "online step" the wall time of
@@ -196,9 +196,11 @@ def main() -> None:
     print(f"| paper (RTX 3070) | {PAPER_INFERENCE_MS:.0f} | {PAPER_TRAINING_MS:.0f} (training) | "
           f"{PAPER_INFERENCE_MS + PAPER_TRAINING_MS:.0f} |")
     if compile_s is not None:
-        print(f"\ncompiled: {sum(v or 0.0 for v in compile_s.values()):.1f} s compiling in the first step ("
-              + ", ".join(f"{k} {v or 0.0:.1f} s" for k, v in compile_s.items()) + "; torch.compile's disk caches "
-              "make a second process faster)")
+        loaded = [k for k, c in learner.compiled.items() if c.loaded]
+        print(f"\ncompiled: {sum(v or 0.0 for v in compile_s.values()):.1f} s compiling or loading in the first step ("
+              + ", ".join(f"{k} {v or 0.0:.1f} s" for k, v in compile_s.items())
+              + (f"; loaded from disk: {', '.join(loaded)}" if loaded else "; compiled here and saved, so a second "
+                 "process loads them") + ")")
     if args.batch > 1:
         roB = rollout(track, args.batch, 60)
         print(f"\n{args.batch} independent learners, one online step each (inference + GVM + GLC update), "

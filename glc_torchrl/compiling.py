@@ -4,21 +4,39 @@
 reduced to the call's tensors, inductor's C++ wrapper); if compiling fails (no C++ compiler, an
 unsupported op) it warns once and runs ``eager``, the same maths. Nothing here imports the compiler
 until something is compiled.
+
+**Compiled functions on disk** (``MaybeCompiled(..., cache_key=...)``, the online learner's). A
+second process would otherwise trace ``fn`` with dynamo again (torch.compile's own disk caches keep
+only what comes after tracing): about 10 s for the GLC's online step on a 2-core machine. With a
+``cache_key`` the function is compiled ahead of time (``torch.compile(fn, fullgraph=True)
+.aot_compile``), saved (``save_compiled_function``) under ``$GLC_CACHE_DIR/compiled`` (else the user
+cache; ``GLC_COMPILE_CACHE`` names another folder, ``off`` turns it off), and a later process loads
+it (``torch.compiler.load_compiled_function``) instead of tracing. The file's name is a hash of
+everything the compiled graph depends on: the key (the caller's settings), the source of every
+module of this package and of the modules the caller names (so an edit of the maths never runs a
+stale graph), the call's tensor shapes, dtypes and strides, the grad mode, torch's version, the
+CPU's vector capability and the compiler options. A file that does not load, or a function that
+cannot be compiled ahead of time, falls back to ``torch.compile`` as above (warned once).
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
 import os
+import platform
 import shutil
+import sys
 import time
 import types
 import warnings
-from typing import Callable
+from pathlib import Path
+from typing import Any, Callable, Iterable
 
 import torch
 from torch import nn
 
-__all__ = ["MaybeCompiled", "compiler_available", "cxx_on_path", "own_code", "input_guards", "INDUCTOR_OPTIONS"]
+__all__ = ["MaybeCompiled", "compiler_available", "cxx_on_path", "own_code", "input_guards", "INDUCTOR_OPTIONS",
+           "compiled_cache_dir", "source_digest"]
 
 
 def compiler_available() -> bool:
@@ -62,15 +80,87 @@ def input_guards(entries) -> list[bool]:
             for e in entries]
 
 
-class MaybeCompiled:
-    """``fn`` through ``torch.compile``; after a failure to compile, ``eager`` (the same maths, warned once)."""
+def compiled_cache_dir() -> Path | None:
+    """Where compiled functions are kept (``MaybeCompiled(cache_key=...)``): ``$GLC_COMPILE_CACHE``
+    (``off`` / ``0`` / empty: nowhere, compile in every process), else ``compiled/`` in the project's
+    cache (``$GLC_CACHE_DIR``, else the user cache)."""
+    value = os.environ.get("GLC_COMPILE_CACHE")
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "none", "false") else Path(value).expanduser()
+    from glc_torchrl.tracks.download import cache_root
 
-    def __init__(self, fn: Callable, eager: Callable, name: str):
+    return cache_root() / "compiled"
+
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
+_SOURCE_DIGESTS: dict[str, str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    key = str(path)
+    if key not in _SOURCE_DIGESTS:
+        _SOURCE_DIGESTS[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _SOURCE_DIGESTS[key]
+
+
+def source_digest(objects: Iterable[Any] = ()) -> str:
+    """sha256 over the source of every ``.py`` file of this package and of the modules that define
+    ``objects`` (classes or instances, e.g. a LossModule subclass in a user's script) and their bases."""
+    files = set(_PACKAGE_DIR.rglob("*.py"))
+    for obj in objects:
+        cls = obj if isinstance(obj, type) else type(obj)
+        for c in cls.__mro__:
+            f = getattr(sys.modules.get(c.__module__), "__file__", None)
+            if f and f.endswith(".py"):
+                files.add(Path(f).resolve())
+    h = hashlib.sha256()
+    for f in sorted(files):
+        h.update(str(f.relative_to(_PACKAGE_DIR) if f.is_relative_to(_PACKAGE_DIR) else f.name).encode())
+        h.update(_file_digest(f).encode())
+    return h.hexdigest()
+
+
+def _call_signature(x) -> str:
+    """Shapes, dtypes, strides and devices of the call's tensors (nested dicts / tuples / lists), in order."""
+    if isinstance(x, torch.Tensor):
+        return f"T{tuple(x.shape)}{x.dtype}{x.stride()}{x.device}{int(x.requires_grad)}"
+    if isinstance(x, dict):
+        return "{" + ",".join(f"{k!r}:{_call_signature(v)}" for k, v in x.items()) + "}"
+    if isinstance(x, (tuple, list)):
+        return "(" + ",".join(_call_signature(v) for v in x) + ")"
+    return repr(x)
+
+
+def _guard_failure(e: BaseException) -> bool:
+    """Whether ``e`` is a loaded compiled function refusing its inputs (another shape, dtype, grad mode)."""
+    return isinstance(e, RuntimeError) and "GuardManager check failed" in str(e)
+
+
+class MaybeCompiled:
+    """``fn`` through ``torch.compile``; after a failure to compile, ``eager`` (the same maths, warned once).
+
+    ``cache_key`` (a string of the settings the traced graph depends on beyond its inputs' shapes) and
+    ``source_of`` (objects whose modules' source the graph depends on, besides this package): keep the
+    compiled function on disk (module docstring; without a cache folder, torch.compile as above). ``fn`` must then be a bound method (its object is
+    passed again to the loaded function). ``loaded`` counts the compiled functions read from disk,
+    ``compile_s`` is the first call's time (compiling or loading included).
+    """
+
+    def __init__(self, fn: Callable, eager: Callable, name: str, cache_key: str | None = None,
+                 source_of: Iterable[Any] = ()):
         self.fn, self.name = eager, name
+        self._method = fn
         self.compiled = torch.compile(own_code(fn), dynamic=False,
                                       options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS})
         self.failed: BaseException | None = None
         self.compile_s: float | None = None
+        self.cache_key = cache_key
+        self._source_of = tuple(source_of)
+        self._ahead: dict[str, Callable] = {}  # compiled-ahead functions by call signature
+        self._current: Callable | None = None  # the one the last call used
+        self._ahead_failed: BaseException | None = None
+        self.loaded = 0
+        self._root: Path | None | bool = False  # the cache folder, resolved at the first call
 
     def __call__(self, *args):
         if self.failed is not None:
@@ -78,7 +168,7 @@ class MaybeCompiled:
         first = self.compile_s is None
         t0 = time.perf_counter()
         try:
-            out = self.compiled(*args)
+            out = self._call_compiled(args)
         except Exception as e:  # noqa: BLE001 -- any compiler failure: the eager function is the same maths
             self.failed = e
             warnings.warn(f"compiling the {self.name} failed ({type(e).__name__}: {str(e)[:200]}); "
@@ -87,3 +177,74 @@ class MaybeCompiled:
         if first:
             self.compile_s = time.perf_counter() - t0
         return out
+
+    def __getstate__(self) -> dict:
+        """Without the compiled-ahead functions (they belong to this process): a pickled or copied
+        object, or torch.compile pickling its inputs for its guards, gets none (they load again)."""
+        state = self.__dict__.copy()
+        state["_ahead"], state["_current"] = {}, None
+        return state
+
+    # ------------------------------------------------------------------ compiled ahead, on disk
+    def _call_compiled(self, args):
+        if self._root is False:  # resolved at the first call: no folder, no use in compiling ahead
+            self._root = compiled_cache_dir() if self.cache_key is not None else None
+        if self._root is None or self._ahead_failed is not None:
+            return self.compiled(*args)
+        obj = self._method.__self__
+        if self._current is not None:
+            try:
+                return self._current(obj, *args)
+            except Exception as e:  # noqa: BLE001
+                if not _guard_failure(e):  # guards run before the graph: a refused call changed nothing
+                    raise
+        sig = f"grad={int(torch.is_grad_enabled())}" + _call_signature(args)
+        if sig in self._ahead:
+            self._current = self._ahead[sig]
+            return self._current(obj, *args)
+        try:
+            fn, out = self._ahead_call(args, sig)
+        except Exception as e:  # noqa: BLE001 -- torch.compile (dynamo) may still compile what aot_compile cannot
+            self._ahead_failed = e
+            warnings.warn(f"compiling the {self.name} ahead of time failed ({type(e).__name__}: {str(e)[:200]}); "
+                          "torch.compile compiles it in each process", RuntimeWarning, stacklevel=3)
+            return self.compiled(*args)
+        self._ahead[sig] = self._current = fn
+        return out
+
+    def _path(self, sig: str) -> Path:
+        key = "\n".join([self.cache_key or "", self.name, source_digest(self._source_of), sig,
+                         torch.__version__, platform.python_version(),
+                         platform.machine(), torch.backends.cpu.get_cpu_capability(), repr(INDUCTOR_OPTIONS)])
+        slug = "".join(c if c.isalnum() else "_" for c in self.name)
+        return self._root / f"{slug}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.pt"
+
+    def _ahead_call(self, args, sig: str) -> tuple[Callable, Any]:
+        """(the compiled-ahead function for calls like ``args``, its output on ``args``): read from
+        disk if its file exists and takes these inputs, else compiled now and saved (when a cache
+        folder is set)."""
+        obj = self._method.__self__
+        path = self._path(sig)
+        if path.is_file():
+            try:
+                with open(path, "rb") as f:
+                    fn = torch.compiler.load_compiled_function(f)
+                out = fn(obj, *args)
+                self.loaded += 1
+                return fn, out
+            except Exception as e:  # noqa: BLE001 -- a stale or broken file: compile anew and overwrite it
+                warnings.warn(f"{path} did not load ({type(e).__name__}: {str(e)[:200]}); compiling the "
+                              f"{self.name} anew", RuntimeWarning, stacklevel=4)
+        # the plain function with its object as the first input: the saved file then holds the
+        # compiled graph and its guards, not a pickled copy of the object
+        fn = torch.compile(self._method.__func__, fullgraph=True, dynamic=False,
+                           options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS}).aot_compile(((obj, *args), {}))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            fn.save_compiled_function(str(tmp))
+            os.replace(tmp, path)  # atomic: the processes of a sweep may write the same file
+        except OSError as e:
+            warnings.warn(f"could not save the compiled {self.name} to {path} ({e}); the next process "
+                          "compiles it again", RuntimeWarning, stacklevel=4)
+        return fn, fn(obj, *args)

@@ -407,16 +407,58 @@ def test_compiled_functions_of_two_learners_never_share_graphs():
     assert ca.failed is None and cb.failed is None
 
 
-def test_compile_failure_falls_back_to_eager_with_one_warning(stadium_track):
+@pytest.mark.slow  # four small compiles, ~40 s
+@pytest.mark.skipif(not cxx_on_path(), reason="no C++ compiler")
+def test_compiled_functions_on_disk_load_in_a_new_object_and_miss_on_another_key(tmp_path, monkeypatch):
+    """MaybeCompiled(cache_key=...) compiles ahead of time and saves the function; another object
+    with the same key loads it (no compiling); another key, another shape or a broken file compile
+    anew; GLC_COMPILE_CACHE=off writes nothing."""
+    monkeypatch.setenv("GLC_COMPILE_CACHE", str(tmp_path))
+    x = torch.linspace(-1.0, 1.0, 5)
+    a = _Scaled(2.0)
+    ca = MaybeCompiled(a.f, a.f, "toy", cache_key="k=2")
+    assert_close_across_paths(ca(x), 2.0 * torch.sin(x), steps=2)
+    files = sorted(tmp_path.glob("toy-*.pt"))
+    assert len(files) == 1 and ca.loaded == 0 and ca.failed is None
+    b = _Scaled(2.0)
+    cb = MaybeCompiled(b.f, b.f, "toy", cache_key="k=2")
+    assert_close_across_paths(cb(x), 2.0 * torch.sin(x), steps=2)
+    assert cb.loaded == 1 and sorted(tmp_path.glob("toy-*.pt")) == files
+    y = torch.linspace(-1.0, 1.0, 7, dtype=torch.float64)  # another shape and dtype: a file of its own
+    assert_close_across_paths(cb(y), 2.0 * torch.sin(y), steps=2)
+    assert_close_across_paths(cb(x), 2.0 * torch.sin(x), steps=2)  # back to the first, kept in memory
+    assert len(list(tmp_path.glob("toy-*.pt"))) == 2
+    c = _Scaled(3.0)  # another setting is another key: never the k=2 graph
+    cc = MaybeCompiled(c.f, c.f, "toy", cache_key="k=3")
+    assert_close_across_paths(cc(x), 3.0 * torch.sin(x), steps=2)
+    assert cc.loaded == 0 and len(list(tmp_path.glob("toy-*.pt"))) == 3
+    for f in files:
+        f.write_bytes(b"not a compiled function")
+    d = _Scaled(2.0)
+    cd = MaybeCompiled(d.f, d.f, "toy", cache_key="k=2")
+    with pytest.warns(RuntimeWarning, match="did not load"):
+        assert_close_across_paths(cd(x), 2.0 * torch.sin(x), steps=2)
+    assert cd.loaded == 0 and cd.failed is None
+    off = tmp_path / "off"
+    monkeypatch.setenv("GLC_COMPILE_CACHE", "off")
+    monkeypatch.setenv("GLC_CACHE_DIR", str(off))
+    e = _Scaled(2.0)
+    ce = MaybeCompiled(e.f, e.f, "toy", cache_key="k=2")
+    assert_close_across_paths(ce(x), 2.0 * torch.sin(x), steps=2)
+    assert ce.loaded == 0 and not off.exists()
+
+
+def test_compile_failure_falls_back_to_eager_with_one_warning(stadium_track, monkeypatch):
     ro = _env(stadium_track, [0]).rollout(3, compose(StanleySine(), make_pid()), break_when_any_done=False)
     eager, comp = _learner("improved"), _learner("improved", compile=True)
 
-    def fail(*_):
+    def fail(*_, **__):
         raise RuntimeError("no C++ compiler (test)")
 
     for c in comp.compiled.values():
         c.compiled = fail
-    with pytest.warns(RuntimeWarning, match="compiling the online update failed"):
+    monkeypatch.setattr(torch, "compile", fail)  # compiling ahead of time (the disk cache's) fails too
+    with pytest.warns(RuntimeWarning, match="compiling the online update failed"):  # (and "ahead of time")
         for k in range(2):
             a, b = eager.update(ro[:, k]), comp.update(ro[:, k])
     assert isinstance(comp.compiled["update"].failed, RuntimeError)

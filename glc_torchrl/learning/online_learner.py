@@ -218,8 +218,15 @@ class OnlineGLCLearner:
             self.compiled: dict[str, MaybeCompiled] = {}
             self._fns: dict[str, Callable] = {"steer": self._steer_all, "update": self._online_step}
             return
-        self.compiled = {"steer": MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward"),
-                         "update": MaybeCompiled(self._online_step_in_graph, self._online_step, "online update")}
+        # what the compiled graphs depend on beyond their inputs: a second process with the same key
+        # (and the same source, shapes, torch and CPU) loads them from disk instead of tracing again
+        key = repr((type(self).__qualname__, type(self.glc_loss).__qualname__, self.E, self.t_s,
+                    sorted(self.settings.items()), self.signature()))
+        source_of = (self, self.gvm_loss, self.glc_loss, *self._nets.values())
+        self.compiled = {"steer": MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward",
+                                                cache_key=key, source_of=source_of),
+                         "update": MaybeCompiled(self._online_step_in_graph, self._online_step, "online update",
+                                                 cache_key=key, source_of=source_of)}
         self._fns = dict(self.compiled)
 
     # ------------------------------------------------------------------ the public steps

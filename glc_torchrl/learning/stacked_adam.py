@@ -39,8 +39,9 @@ class StackedAdam:
 
     ``weights`` is updated in place. ``state`` holds the tensors a step reads and writes (passed
     into compiled graphs as inputs): ``exp_avg``, ``exp_avg_sq`` [E, P], ``step`` [E] (float32, as
-    torch.optim keeps it) and ``lr`` (a 0-d tensor: a compiled graph reads it, so a new rate needs
-    no new graph).
+    torch.optim keeps it) and ``lr`` (a [1] float64 tensor: a compiled graph reads it as data, so a
+    new rate needs no new graph. Not 0-d: dynamo reads a 0-d float64 input as a Python number, and
+    the step's graph then had to be traced a second time with the rate fixed as a constant).
     """
 
     def __init__(self, weights: Tensor, lr: float):
@@ -52,7 +53,7 @@ class StackedAdam:
         self.state: dict[str, Tensor] = {
             "exp_avg": torch.zeros_like(weights), "exp_avg_sq": torch.zeros_like(weights),
             "step": torch.zeros(E, dtype=torch.float32, device=weights.device),
-            "lr": torch.tensor(self.lr, dtype=torch.float64, device=weights.device)}
+            "lr": torch.tensor([self.lr], dtype=torch.float64, device=weights.device)}
 
     def step(self, grad: Tensor, active: Tensor) -> None:
         """One Adam step of the learners where ``active`` [E] (bool) is True, with ``grad`` [E, P]."""
@@ -107,9 +108,11 @@ def adam_step_(weights: Tensor, grad: Tensor, state: dict[str, Tensor], active: 
     # over its weights ([E, 1]: the bias corrections are per row), then the skipping rows put back.
     # Row views as E parameters would be the literal form, but a graph that mutates E views of
     # one input copies the whole input per view (E^2 work: 0.9 s a step at E = 64).
+    # capturable=True: the rate and the bias corrections stay tensors (the default form turns the
+    # step size into a Python number, a value the graph would have to be specialised on).
     stepped = (weights, m, v, step)
     before = [t.clone() for t in stepped]
-    adam([weights], [grad], [m], [v], [], [step.unsqueeze(1)], foreach=False, lr=state["lr"], **kw)
+    adam([weights], [grad], [m], [v], [], [step.unsqueeze(1)], foreach=False, capturable=True, lr=state["lr"], **kw)
     keep = active.reshape(-1)
     for t, b in zip(stepped, before):
         t.copy_(torch.where(keep.reshape(-1, *[1] * (t.dim() - 1)), t, b))
