@@ -14,8 +14,8 @@ cache; ``GLC_COMPILE_CACHE`` names another folder, ``off`` turns it off), and a 
 it (``torch.compiler.load_compiled_function``) instead of tracing. The file's name is a hash of
 everything the compiled graph depends on: the key (the caller's settings), the source of every
 module of this package and of the modules the caller names (so an edit of the maths never runs a
-stale graph), the call's tensor shapes, dtypes and strides, the grad mode, torch's version, the
-CPU's vector capability and the compiler options. A file that does not load, or a function that
+stale graph), the call's tensor shapes, dtypes and strides, the grad mode, the torch thread count,
+torch's version, the CPU's vector capability and the compiler options. A file that does not load, or a function that
 cannot be compiled ahead of time, falls back to ``torch.compile`` as above (warned once).
 """
 from __future__ import annotations
@@ -80,6 +80,11 @@ def input_guards(entries) -> list[bool]:
             for e in entries]
 
 
+def _torch_compile(fn: Callable, **kwargs):
+    """``torch.compile`` as every function here is compiled: static shapes, input guards only, ``INDUCTOR_OPTIONS``."""
+    return torch.compile(fn, dynamic=False, options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS}, **kwargs)
+
+
 def compiled_cache_dir() -> Path | None:
     """Where compiled functions are kept (``MaybeCompiled(cache_key=...)``): ``$GLC_COMPILE_CACHE``
     (``off`` / ``0`` / empty: nowhere, compile in every process), else ``compiled/`` in the project's
@@ -141,17 +146,17 @@ class MaybeCompiled:
 
     ``cache_key`` (a string of the settings the traced graph depends on beyond its inputs' shapes) and
     ``source_of`` (objects whose modules' source the graph depends on, besides this package): keep the
-    compiled function on disk (module docstring; without a cache folder, torch.compile as above). ``fn`` must then be a bound method (its object is
-    passed again to the loaded function). ``loaded`` counts the compiled functions read from disk,
-    ``compile_s`` is the first call's time (compiling or loading included).
+    compiled function on disk (module docstring; without a cache folder, torch.compile as above).
+    ``fn`` must then be a bound method (its object is passed again to the loaded function).
+    ``loaded`` counts the compiled functions read from disk, ``compile_s`` is the first call's time
+    (compiling or loading included).
     """
 
     def __init__(self, fn: Callable, eager: Callable, name: str, cache_key: str | None = None,
                  source_of: Iterable[Any] = ()):
         self.fn, self.name = eager, name
         self._method = fn
-        self.compiled = torch.compile(own_code(fn), dynamic=False,
-                                      options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS})
+        self.compiled = _torch_compile(own_code(fn))
         self.failed: BaseException | None = None
         self.compile_s: float | None = None
         self.cache_key = cache_key
@@ -160,7 +165,8 @@ class MaybeCompiled:
         self._current: Callable | None = None  # the one the last call used
         self._ahead_failed: BaseException | None = None
         self.loaded = 0
-        self._root: Path | None | bool = False  # the cache folder, resolved at the first call
+        #: where the compiled-ahead functions are kept; None: compile with torch.compile in each process
+        self._root = compiled_cache_dir() if cache_key is not None else None
 
     def __call__(self, *args):
         if self.failed is not None:
@@ -187,8 +193,6 @@ class MaybeCompiled:
 
     # ------------------------------------------------------------------ compiled ahead, on disk
     def _call_compiled(self, args):
-        if self._root is False:  # resolved at the first call: no folder, no use in compiling ahead
-            self._root = compiled_cache_dir() if self.cache_key is not None else None
         if self._root is None or self._ahead_failed is not None:
             return self.compiled(*args)
         obj = self._method.__self__
@@ -222,8 +226,7 @@ class MaybeCompiled:
 
     def _ahead_call(self, args, sig: str) -> tuple[Callable, Any]:
         """(the compiled-ahead function for calls like ``args``, its output on ``args``): read from
-        disk if its file exists and takes these inputs, else compiled now and saved (when a cache
-        folder is set)."""
+        disk if its file exists and takes these inputs, else compiled now and saved."""
         obj = self._method.__self__
         path = self._path(sig)
         if path.is_file():
@@ -238,8 +241,7 @@ class MaybeCompiled:
                               f"{self.name} anew", RuntimeWarning, stacklevel=4)
         # the plain function with its object as the first input: the saved file then holds the
         # compiled graph and its guards, not a pickled copy of the object
-        fn = torch.compile(self._method.__func__, fullgraph=True, dynamic=False,
-                           options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS}).aot_compile(((obj, *args), {}))
+        fn = _torch_compile(self._method.__func__, fullgraph=True).aot_compile(((obj, *args), {}))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
