@@ -63,6 +63,10 @@ class TrackEnv(EnvBase):
     """
 
     batch_locked = True
+    #: the env's float dtype. A class attribute, not an instance one: saving a compiled step pickles the
+    #: env's guard state, and torch 2.13's guard pickler writes an untracked instance attribute as
+    #: missing, the global torch.float64 object with it, and that file then fails to load
+    dtype = torch.float64
 
     def __init__(
         self,
@@ -100,7 +104,6 @@ class TrackEnv(EnvBase):
         self._groups = [(i, torch.nonzero(rows == i).reshape(-1).to(device)) for i in range(len(self.tracks))
                         if bool((rows == i).any())]
         self.plant = plant
-        self.dtype = torch.float64
         self.default_params = params.clone().to(self.device)
         #: the perturbation kinds of this env's rows (``params["perturb"]``), in the order they act
         self.perturbations = kinds_in(self.default_params)
@@ -119,27 +122,48 @@ class TrackEnv(EnvBase):
         self.initial_speed_m_s = initial_speed_m_s
         self.start_s_m = float(start_s_m)
         # the episode's limits as tensors: a compiled step takes them as inputs, so another max_steps,
-        # start or margin reuses the compiled graph (python numbers would be baked into it)
+        # start or margin reuses the compiled graph (python numbers would be baked into it). [1], not
+        # 0-d: dynamo reads a 0-d input as a Python number and traces the step a second time
         self._lap_end_m = self.start_s_m + self.laps * self.lap_length_m
-        self._max_steps = torch.tensor(self.max_steps, dtype=torch.int64, device=device)
-        self._off_track_margin_m = torch.tensor(self.off_track_margin_m, dtype=self.dtype, device=device)
+        self._max_steps = torch.tensor([self.max_steps], dtype=torch.int64, device=device)
+        self._off_track_margin_m = torch.tensor([self.off_track_margin_m], dtype=self.dtype, device=device)
         self._memory_template = self._initial_memory(self.default_params)
         # (not ``compile``: EnvBase takes that keyword for torch.compile of the whole step_and_maybe_reset)
         self.observation_compiled = bool(compile_observation)
         #: ``_measure_math`` (eager) or its compiled version: the only place the geometry runs
         self._measure = self._measure_math
-        if self.observation_compiled:
-            from glc_torchrl.compiling import MaybeCompiled
-
-            self._measure = MaybeCompiled(self._measure_math, self._measure_math, "env observation")
         #: a ``traceable`` plant's step and the observation as one compiled graph (None: separate calls)
         self._fused = None
         self._plant_keys = frozenset(plant.param_keys)
-        if self.observation_compiled and plant.traceable and not plant.needs_observation:
-            self._fused = MaybeCompiled(self._transition_math, self._transition_math, "env step")
+        if self.observation_compiled:
+            from glc_torchrl.compiling import MaybeCompiled
+
+            key, source_of = self._compile_key()
+            self._measure = MaybeCompiled(self._measure_math, self._measure_math, "env observation",
+                                          cache_key=key, source_of=source_of)
+            if plant.traceable and not plant.needs_observation:
+                self._fused = MaybeCompiled(self._transition_math, self._transition_math, "env step",
+                                            cache_key=key, source_of=source_of)
         self._make_spec()
         self._generator = torch.Generator(device="cpu")
         self._set_seed(seed)
+
+    def _compile_key(self) -> tuple[str, tuple]:
+        """What the compiled step depends on beyond its inputs (``MaybeCompiled``'s ``cache_key`` and
+        ``source_of``): a second process with an equal key loads the compiled functions from disk
+        instead of tracing them again. The settings the trace bakes in (batch, t_s, horizon, laps,
+        rows per track), the tracks, references, plant and perturbation kinds (their numbers and
+        tensors, ``structure_digest``), and the source of ``envs`` besides ``glc_torchrl``'s."""
+        from glc_torchrl.compiling import structure_digest
+
+        import envs
+
+        groups = [(i, idx.tolist()) for i, idx in self._groups]
+        digest = structure_digest(self.tracks, self.references, self.plant, self.perturbations, groups,
+                                  sorted(self._plant_keys))
+        key = repr((type(self).__qualname__, tuple(self.batch_size), self.dt_s, self.horizon, self.laps,
+                    str(self.device), digest))
+        return key, (self, self.plant, *self.perturbations, envs)
 
     @property
     def compile_s(self) -> float:

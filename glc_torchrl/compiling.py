@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 __all__ = ["MaybeCompiled", "compiler_available", "cxx_on_path", "own_code", "input_guards", "INDUCTOR_OPTIONS",
-           "compiled_cache_dir", "source_digest"]
+           "compiled_cache_dir", "source_digest", "structure_digest"]
 
 
 def compiler_available() -> bool:
@@ -110,9 +110,17 @@ def _file_digest(path: Path) -> str:
 
 def source_digest(objects: Iterable[Any] = ()) -> str:
     """sha256 over the source of every ``.py`` file of this package and of the modules that define
-    ``objects`` (classes or instances, e.g. a LossModule subclass in a user's script) and their bases."""
+    ``objects`` (classes or instances, e.g. a LossModule subclass in a user's script) and their bases;
+    a module among ``objects`` adds its file, a package every ``.py`` file under it."""
     files = set(_PACKAGE_DIR.rglob("*.py"))
     for obj in objects:
+        if isinstance(obj, types.ModuleType):
+            f = getattr(obj, "__file__", None)
+            if f and f.endswith("__init__.py"):
+                files.update(p.resolve() for p in Path(f).parent.rglob("*.py"))
+            elif f and f.endswith(".py"):
+                files.add(Path(f).resolve())
+            continue
         cls = obj if isinstance(obj, type) else type(obj)
         for c in cls.__mro__:
             f = getattr(sys.modules.get(c.__module__), "__file__", None)
@@ -122,6 +130,55 @@ def source_digest(objects: Iterable[Any] = ()) -> str:
     for f in sorted(files):
         h.update(str(f.relative_to(_PACKAGE_DIR) if f.is_relative_to(_PACKAGE_DIR) else f.name).encode())
         h.update(_file_digest(f).encode())
+    return h.hexdigest()
+
+
+def structure_digest(*objects: Any) -> str:
+    """sha256 of what a traced function may read from ``objects`` besides its inputs, for a
+    ``cache_key``: Python numbers, strings and bools (a trace bakes them in), tensors' shapes, dtypes
+    and values, through lists, tuples, dicts and the public attributes of objects (names without a
+    leading underscore: the private ones of tracks and references are caches of the public ones);
+    functions and methods are left out (their source is ``source_digest``'s)."""
+    h = hashlib.sha256()
+    seen: set[int] = set()
+
+    def walk(x, depth: int) -> None:
+        if x is None or isinstance(x, (bool, int, float, str, torch.dtype, torch.device)):
+            h.update(f"{type(x).__name__}:{x!r};".encode())
+        elif isinstance(x, torch.Tensor):
+            t = x.detach().cpu().contiguous()
+            h.update(f"T{tuple(t.shape)}{t.dtype};".encode())
+            h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(x, (types.FunctionType, types.MethodType, types.BuiltinFunctionType, types.ModuleType)):
+            h.update(b"fn;")
+        elif id(x) in seen or depth > 8:
+            h.update(b"seen;")
+        elif isinstance(x, (list, tuple)):
+            seen.add(id(x))
+            h.update(f"{type(x).__name__}[{len(x)}](".encode())
+            for v in x:
+                walk(v, depth + 1)
+            h.update(b")")
+        elif isinstance(x, dict):
+            seen.add(id(x))
+            h.update(f"dict[{len(x)}](".encode())
+            for k in sorted(x, key=repr):
+                h.update(f"{k!r}=".encode())
+                walk(x[k], depth + 1)
+            h.update(b")")
+        elif isinstance(x, type):
+            h.update(f"class:{x.__module__}.{x.__qualname__};".encode())
+        else:
+            seen.add(id(x))
+            cls = type(x)
+            h.update(f"obj:{cls.__module__}.{cls.__qualname__}(".encode())
+            for k in sorted(getattr(x, "__dict__", {})):
+                if not k.startswith("_"):
+                    h.update(f"{k}=".encode())
+                    walk(vars(x)[k], depth + 1)
+            h.update(b")")
+
+    walk(list(objects), 0)
     return h.hexdigest()
 
 

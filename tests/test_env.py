@@ -177,9 +177,63 @@ def test_compiled_step_equals_eager(stadium_track, plant, perturb, two_tracks):
         runs.append(torch.stack(tds))
         if compiled:
             assert env._fused.failed is None and env._fused.compile_s is not None
+            assert env._fused._ahead_failed is None  # compiled ahead of time and kept on disk
     for key in runs[0].keys(True, True):
         a, b = runs[0].get(key), runs[1].get(key)
         if a.is_floating_point():
             assert_close_across_paths(b, a, steps=40, msg=str(key))
         else:
             assert torch.equal(a, b), key
+
+
+def test_compiled_step_key_names_what_the_trace_bakes_in(stadium_track):
+    """The key of the env's compiled functions on disk (``TrackEnv._compile_key``): equal for envs
+    whose step traces the same graph (other episode limits, start, vehicle: tensors the step reads),
+    different where the trace would differ (another track's geometry, plant, perturbation kind, batch,
+    t_s), so a second process never loads a graph traced for another env."""
+    from conftest import stadium_arrays
+    from glc_torchrl.tracks import Track
+
+    def key(track=stadium_track, plant="kinematic", perturb="none", batch=1, vehicle="tesla_model3", **kw):
+        params = make_perturbed_params(get_vehicle(vehicle), perturb, batch)
+        return TrackEnv(track, build_reference(track), make_plant(plant), params, seed=0, **kw)._compile_key()[0]
+
+    base = key()
+    assert key(max_steps=7, start_s_m=12.0, off_track_margin_m=0.3, vehicle="toyota_prius") == base
+    xy, heading, kappa, length = stadium_arrays(straight_m=150.0, radius_m=41.0)
+    w = np.full(len(heading), 6.0)
+    other = Track.from_arrays("stadium", xy, heading, kappa, w, w, length_m=length, source="test:stadium")
+    for changed in (key(track=other), key(plant="dynamic"), key(perturb="D1"), key(perturb="D2"), key(batch=2),
+                    key(dt_s=0.05)):
+        assert changed != base
+
+
+@pytest.mark.slow  # compiles once (~30-60 s)
+def test_compiled_step_loads_from_disk_and_reads_the_limits_at_call_time(stadium_track, tmp_path, monkeypatch):
+    """A second env of the same key loads the compiled step and observation saved by the first (no
+    trace), and the limits that are tensors (max steps, lap end) are read at each call, not baked in:
+    the loaded step truncates at the second env's max_steps, as its eager twin does."""
+    from glc_torchrl.compiling import cxx_on_path
+    from numerics import assert_close_across_paths
+
+    if not cxx_on_path():
+        pytest.skip("no C++ compiler for torch.compile")
+    monkeypatch.setenv("GLC_COMPILE_CACHE", str(tmp_path))
+    first = _env(stadium_track, compile_observation=True)
+    _drive(first, 3)
+    assert first._fused._ahead_failed is None and first._fused.loaded == 0
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert len(files) == 2, files  # the step and the observation
+    runs = []
+    for compiled in (False, True):
+        env = _env(stadium_track, compile_observation=compiled, max_steps=6, start_s_m=30.0)
+        runs.append(_drive(env, 8))
+        if compiled:
+            assert env._fused.loaded == 1 and env._measure.loaded == 1
+            assert env._fused.failed is None and env._fused._ahead_failed is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == files
+    eager, loaded = runs
+    assert loaded["next", "truncated"].reshape(-1).tolist() == [False] * 5 + [True] + [False] * 2
+    assert torch.equal(loaded["next", "truncated"], eager["next", "truncated"])
+    for k in ("lateral_error_m", "progress_s_m", "plant_state"):
+        assert_close_across_paths(loaded["next", k], eager["next", k], steps=8, msg=k)
