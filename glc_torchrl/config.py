@@ -168,7 +168,9 @@ class GLCConfig(ControllerConfig):
     horizon_steps: Optional[int] = in_range(None, "[1, 100]")  # H: the GLC loss is taken after an H-step GVM rollout (paper: 1)
     # the GLC's command moves at most this fast (rad/s; smooth saturation, models/glc.py); 0 = off (paper)
     steer_rate_limit_rad_s: Optional[float] = in_range(None, "[0, 100]")
-    horizon_loss: Optional[str] = None  # end: the error after the H-step rollout | every_step: at each of its H steps
+    # end: the error after the H-step rollout | every_step: at each of its H steps | closed_loop: at each
+    # step of a rollout that evaluates the GLC again at each predicted state
+    horizon_loss: Optional[str] = None
     hidden_dim: int = in_range(32, "[1, 4096]")
     heads: int = in_range(2, "[1, 64]")
     num_layers: int = in_range(2, "[1, 64]")

@@ -37,7 +37,13 @@ fixed (one code path for ``vmap`` and ``torch.compile``) and a NaN never reaches
   command. ``horizon_loss="every_step"`` (ours, with ``desired="lookahead"``): the error is taken at
   every step j = 1..H of the rollout, to the reference point j L / H v t_s ahead (L =
   ``lookahead_steps``), and averaged, instead of at step H alone ("end"): the whole previewed
-  path counts, not only where the rollout ends. The GVM runs with DETACHED parameters, so the loss's gradient reaches G2O_c and MLP_c
+  path counts, not only where the rollout ends. ``horizon_loss="closed_loop"`` (ours, with
+  ``desired="lookahead"``): the rollout does not hold delta_k; the GLC is evaluated again at each
+  predicted state (its observation on the reference window, ``graphs.observation_on_window``), the
+  GVM with the graph of that state, the error at each step j = 1..H is to the reference at the
+  predicted car's own progress, and the rate term averages the rates of the H commands: the GLC
+  learns from where its own later commands take the car (the MPC's view of its horizon), not from
+  where one held command would. The GVM runs with DETACHED parameters, so the loss's gradient reaches G2O_c and MLP_c
   only, through the GVM's inputs (its actuator node and the bicycle prior), and never leaves a
   ``.grad`` on a GVM parameter (the paper: the error is backpropagated into G2O_c and MLP_c).
 """
@@ -53,7 +59,9 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
-from glc_torchrl.models.graphs import DESIRED_MODES, desired_from_td, gvm_inputs_from_td, wrap_angle_t
+from glc_torchrl.models.graphs import (DESIRED_MODES, desired_from_td, gvm_inputs_from_td, observation_on_window,
+                                      wrap_angle_t)
+from glc_torchrl.reference import interpolate_window
 from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 
 __all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td"]
@@ -210,7 +218,7 @@ class GVMLoss(LossModule):
 
 
 #: where along the GLC loss's GVM rollout the error is taken (``GLCLoss(horizon_loss=)``)
-HORIZON_LOSSES = ("end", "every_step")
+HORIZON_LOSSES = ("end", "every_step", "closed_loop")
 
 
 class GLCLoss(LossModule):
@@ -241,9 +249,9 @@ class GLCLoss(LossModule):
         self.horizon_steps = int(horizon_steps)
         if horizon_loss not in HORIZON_LOSSES:
             raise ValueError(f"GLCLoss: horizon_loss must be one of {HORIZON_LOSSES}, got {horizon_loss!r}")
-        if horizon_loss == "every_step" and desired != "lookahead":
-            raise ValueError("GLCLoss: horizon_loss='every_step' needs desired='lookahead' (a reference point per "
-                             f"step of the rollout), got desired={desired!r}")
+        if horizon_loss in ("every_step", "closed_loop") and desired != "lookahead":
+            raise ValueError(f"GLCLoss: horizon_loss={horizon_loss!r} needs desired='lookahead' (a reference point "
+                             f"per step of the rollout), got desired={desired!r}")
         self.horizon_loss = horizon_loss
         self.steer_rate_limit_rad_s = float(steer_rate_limit_rad_s)
         self.glc = glc
@@ -267,6 +275,29 @@ class GLCLoss(LossModule):
             return self.gvm(*args)
         return torch.func.functional_call(self.gvm, {k: v.detach() for k, v in params.items()}, args)
 
+    def _closed_loop(self, rows: Mapping, X: Tensor, delta32: Tensor, throttle: Tensor, brake: Tensor
+                     ) -> tuple[list[Tensor], list[Tensor]]:
+        """The H-step rollout that re-evaluates the GLC at each predicted state
+        (``horizon_loss="closed_loop"``): X_{j+1} = GVM(X_j, delta_j) with the GVM's graph read at X_j,
+        delta_{j+1} = the GLC's command at ``observation_on_window(X_{j+1})`` (delta_0: at the
+        measured observation). Returns the error at each X_{j+1} to the reference at its own progress
+        (``position_error``; j = 0..H-1) and the rates (rad/s) of the H commands."""
+        obs, state, delta = rows, X, delta32
+        prev = rows["prev_steer_cmd_rad"].float()
+        errs, rates = [], []
+        for j in range(self.horizon_steps):
+            rates.append((delta - prev) / self.t_s)
+            steer = delta.to(X.dtype)
+            x, ea = gvm_inputs_from_td(obs, steer, throttle, self.t_s, dtype=torch.float32)
+            state, _ = self._gvm(x, ea, state, steer, throttle, brake, rows["params"], self.t_s)
+            obs = observation_on_window(rows, state, steer)
+            errs.append(self.position_error(interpolate_window(rows["ref_window"], obs["progress_s_m"]), state).float())
+            if j + 1 < self.horizon_steps:
+                prev = delta
+                delta = self.glc.command(obs, self.t_s, self.desired, self.lookahead_steps,
+                                         self.steer_rate_limit_rad_s)[0]
+        return errs, rates
+
     def forward(self, tensordict):
         rows, as_td = _as_rows(tensordict)
         X = state_from_td(rows)
@@ -283,7 +314,12 @@ class GLCLoss(LossModule):
         delta = delta32.to(X.dtype)
         x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
         wf = w.float()
-        if self.horizon_loss == "every_step" and self.horizon_steps > 1:
+        rates = [(delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s]
+        if self.horizon_loss == "closed_loop":
+            errs, rates = self._closed_loop(rows, X, delta32, throttle, brake)
+            loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / len(errs)
+            e = errs[-1]
+        elif self.horizon_loss == "every_step" and self.horizon_steps > 1:
             H = self.horizon_steps
             path, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, H, True)
             points = [desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H) for j in range(1, H)]
@@ -295,8 +331,8 @@ class GLCLoss(LossModule):
             e = self.position_error(desired, X_hat).float()
             loss = _masked_smooth_l1(e, wf, n, self.beta)
         if self.rate_weight > 0.0:
-            rate = (delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s
-            loss = loss + self.rate_weight * _masked_smooth_l1(rate.unsqueeze(-1), wf, n, self.beta)
+            loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
+                                                 for r in rates) / len(rates)
         return _out({
             "loss_glc": loss,
             "position_error_m": _masked_mean(e.detach().norm(dim=-1), wf, n),

@@ -215,7 +215,9 @@ def interpolate_window(window: torch.Tensor, s_query_m: torch.Tensor) -> torch.T
     """
     s_wp = window[..., REF_S]  # [B, H]
     H = s_wp.shape[-1]
-    idx = torch.searchsorted(s_wp.contiguous(), s_query_m.unsqueeze(-1).contiguous(), right=True)
+    # searchsorted(right=True) of a short sorted row, as a count: fused into a compiled graph's loops
+    # (searchsorted is an extern call there) and no copy under vmap
+    idx = (s_wp <= s_query_m.unsqueeze(-1)).sum(-1, keepdim=True)
     i1 = idx.clamp(1, H - 1)  # [B, 1]
     i0 = i1 - 1
     p0 = torch.take_along_dim(window, i0.unsqueeze(-1), dim=-2).squeeze(-2)  # [B, 6]
@@ -229,3 +231,26 @@ def interpolate_window(window: torch.Tensor, s_query_m: torch.Tensor) -> torch.T
     h = out[..., REF_HEADING]
     return torch.cat([out[..., :REF_HEADING], torch.atan2(torch.sin(h), torch.cos(h)).unsqueeze(-1),
                       out[..., REF_HEADING + 1:]], dim=-1)
+
+
+def project_on_window(window: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Frenet coordinates of points ``[B, P, 2]`` (m) on a waypoint window ``[B, H, 6]`` (the env's
+    ``ref_window``): ``(s [B, P], d [B, P], reference heading at s [B, P])``, d positive left.
+
+    About each point's nearest waypoint i, with the point at ``a`` along the waypoint's tangent and
+    ``l`` along its left normal, the path taken as the arc of the waypoint's curvature kappa_i, to
+    second order: ``s = s_i + a (1 + kappa_i l)``, ``d = l - kappa_i a^2 / 2``, heading
+    ``h_i + kappa_i (s - s_i)``. The error is O(kappa^2 a^3): below 1e-3 m within 1.5 m of a waypoint
+    on a 40 m radius. Differentiable in ``points`` (the nearest waypoint is chosen without a
+    gradient). For predicted states near the window (a rollout's), not a search of the whole track
+    (``tracks.frenet``)."""
+    diff = points.unsqueeze(-2) - window[..., :2].unsqueeze(-3)  # [B, P, H, 2]
+    i = (diff * diff).sum(-1).argmin(-1)  # [B, P]
+    near = torch.gather(window, -2, i.unsqueeze(-1).expand(*i.shape, window.shape[-1]))  # [B, P, 6]
+    dp = points - near[..., :2]
+    c, s = torch.cos(near[..., REF_HEADING]), torch.sin(near[..., REF_HEADING])
+    along = dp[..., 0] * c + dp[..., 1] * s
+    left = -dp[..., 0] * s + dp[..., 1] * c
+    kappa = near[..., REF_CURVATURE]
+    ds = along * (1.0 + kappa * left)
+    return near[..., REF_S] + ds, left - 0.5 * kappa * along * along, near[..., REF_HEADING] + kappa * ds

@@ -129,7 +129,7 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     with _SignalGuard() as guard:
         try:
             try:
-                with _progress(cfg, max(r.lap_waypoints for r in world.references)) as bar:
+                with _progress(cfg, max(r.lap_waypoints for r in world.references), len(world.cells)) as bar:
                     for batch in collector:
                         t0 = time.perf_counter()
                         for learner in learners:  # the GVM then the GLC learn from this transition
@@ -457,10 +457,12 @@ class _progress:
 
     LINE_EVERY_PERCENT = 10
 
-    def __init__(self, cfg, total: int):
+    def __init__(self, cfg, total: int, rows: int = 0):
         self.enabled = bool(cfg.run.progress)
         self.total = max(1, int(total))
-        self.desc = f"{cfg.controller.name} {cfg.track.name} {label_of(cfg.perturb)}"
+        # a batched run's rows are the cells of run.rows, not the run's own track and perturbation
+        self.desc = (f"{cfg.controller.name} {rows} rows" if rows else
+                     f"{cfg.controller.name} {cfg.track.name} {label_of(cfg.perturb)}")
         self.bar = None
         self.done = 0
         self.next_line = self.LINE_EVERY_PERCENT

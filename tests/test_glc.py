@@ -466,3 +466,44 @@ def test_checkpoint_path_follows_the_resolved_variant(monkeypatch, tracks_dir):
     explicit = _glc_cfg(["controller.rate_weight=0.5"]).controller  # the same resolved settings
     assert glc_checkpoint_path(explicit, nominal, "dynamic", 0.1, "tesla_model3") == \
         glc_checkpoint_path(cfg, nominal, "dynamic", 0.1, "tesla_model3")
+
+
+def test_observation_on_window_reproduces_the_envs_observation(stadium_track):
+    """A predicted state's observation (``observation_on_window``: the CW and the wheels projected on
+    the reference window) equals the env's own (a search of the whole track) at the states the env
+    visited, on the straight and in the turn of the stadium, to the window's first-order rounding."""
+    from glc_torchrl.models.graphs import observation_on_window
+    from glc_torchrl.objectives import read_rows, state_from_td
+
+    ro = _stream(stadium_track, 200, batch=2)  # from s = 20 m: the straight, then the first half circle
+    rows = {k: v[0] if isinstance(v, torch.Tensor) else {kk: vv[0] for kk, vv in v.items()}
+            for k, v in read_rows(ro.reshape(-1), 1, transitions=False).items()}
+    assert (rows["ref_window"][:, 0, 4].abs() > 0.02).sum() > 100  # many states in the turn (kappa 1/40 m)
+    obs = observation_on_window(rows, state_from_td(rows), rows["prev_steer_cmd_rad"])
+    # m / rad: the window's second-order rounding is O(kappa^2 a^3) (here about 1e-3 m); the wheels
+    # reach 2 cm where the stadium's curvature steps from 0 to 1/40 m (the arc of the waypoint's
+    # curvature is the wrong shape across it) and for the rear wheels, behind the window's first waypoint
+    for k, tol in (("progress_s_m", 5e-3), ("lateral_error_m", 2e-3), ("heading_error_rad", 2e-3),
+                   ("wheels_sd_m", 3e-2)):
+        torch.testing.assert_close(obs[k], rows[k], atol=tol, rtol=0.0, msg=k)
+
+
+def test_closed_loop_horizon_loss_reevaluates_the_glc_along_the_rollout(stadium_track):
+    """``horizon_loss="closed_loop"``: the GLC is evaluated again at each predicted state, so a later
+    step's command depends on the GLC's own earlier ones (its gradient reaches the GLC through the
+    rollout), the rates of all H commands count, and the GVM gets no gradient."""
+    ro = _stream(stadium_track, 20)
+    gvm, glc = _nets()
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=5.0)
+    one = GLCLoss(glc, gvm, 0.1, horizon_steps=1, horizon_loss="closed_loop", **kw)(ro)
+    five = GLCLoss(glc, gvm, 0.1, horizon_steps=5, horizon_loss="closed_loop", **kw)(ro)
+    held = GLCLoss(glc, gvm, 0.1, horizon_steps=5, horizon_loss="every_step", **kw)(ro)
+    assert torch.isfinite(five["loss_glc"]) and float(five["loss_glc"]) != float(one["loss_glc"])
+    assert float(five["loss_glc"]) != float(held["loss_glc"])  # the held command's rollout is another one
+    five["loss_glc"].backward()
+    assert all(p.grad is None for p in gvm.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in glc.parameters())
+    rated = GLCLoss(glc, gvm, 0.1, horizon_steps=5, horizon_loss="closed_loop", rate_weight=1.0, **kw)(ro)
+    assert float(rated["loss_glc"]) > float(five["loss_glc"])
+    with pytest.raises(ValueError, match="needs desired='lookahead'"):
+        GLCLoss(glc, gvm, 0.1, horizon_steps=3, horizon_loss="closed_loop")

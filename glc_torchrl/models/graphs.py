@@ -57,7 +57,7 @@ import torch
 from torch import Tensor
 
 from glc_torchrl.models.g2o import EdgeType, HeteroGraphSpec
-from glc_torchrl.reference import interpolate_window
+from glc_torchrl.reference import interpolate_window, project_on_window
 
 __all__ = [
     "WHEELS",
@@ -80,6 +80,7 @@ __all__ = [
     "glc_graph_inputs",
     "gvm_inputs_from_td",
     "glc_inputs_from_td",
+    "observation_on_window",
 ]
 
 WHEELS = ("front_left", "front_right", "rear_left", "rear_right")
@@ -276,3 +277,28 @@ def glc_inputs_from_td(td: Mapping, t_s: float | Tensor, *, spec: HeteroGraphSpe
     return glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], he, td["prev_steer_cmd_rad"], td["lateral_error_m"],
                             td["progress_s_m"], ref_heading, desired, _params(td, "wheelbase_m"),
                             _params(td, "track_front_m"), _params(td, "track_rear_m"), t_s, spec=spec, dtype=dtype)
+
+
+def observation_on_window(rows: Mapping, state: Tensor, prev_steer_rad: Tensor) -> dict:
+    """The observation keys the GLC reads (``glc_inputs_from_td``, ``desired_from_td("lookahead")``)
+    of a car in ``state`` [B, 4] (x, y, theta, v; m, rad, m/s) whose previous command was
+    ``prev_steer_rad`` [B], on the reference window and vehicle of ``rows`` (their ``ref_window``,
+    ``params``): the CW and the four wheel centres projected with ``reference.project_on_window``.
+    A predicted state's observation, for a rollout that re-evaluates the GLC at each of its steps
+    (``GLCLoss(horizon_loss="closed_loop")``). Returns ``rows`` with ``pose``, ``speed_m_s``,
+    ``progress_s_m``, ``lateral_error_m``, ``heading_error_rad``, ``wheels_sd_m`` and
+    ``prev_steer_cmd_rad`` replaced; Algorithm 1's ``desired`` is not recomputed."""
+    x, y, theta, v = state.unbind(-1)
+    p = rows["params"]
+    off = wheel_offsets_body(p["wheelbase_m"], p["track_front_m"], p["track_rear_m"]).to(state.dtype)  # [B, 4, 2]
+    c, s = torch.cos(theta).unsqueeze(-1), torch.sin(theta).unsqueeze(-1)
+    wheels = torch.stack([x.unsqueeze(-1) + off[..., 0] * c - off[..., 1] * s,
+                          y.unsqueeze(-1) + off[..., 0] * s + off[..., 1] * c], dim=-1)  # [B, 4, 2]
+    points = torch.cat([torch.stack([x, y], dim=-1).unsqueeze(-2), wheels], dim=-2)  # CW, then the wheels
+    s_p, d_p, h_p = project_on_window(rows["ref_window"].to(state.dtype), points)
+    out = dict(rows)
+    out.update(pose=torch.stack([x, y, theta], dim=-1), speed_m_s=v, progress_s_m=s_p[..., 0],
+               lateral_error_m=d_p[..., 0], heading_error_rad=wrap_angle_t(theta - h_p[..., 0]),
+               wheels_sd_m=torch.stack([s_p[..., 1:] - s_p[..., :1], d_p[..., 1:] - d_p[..., :1]], dim=-1),
+               prev_steer_cmd_rad=prev_steer_rad.to(state.dtype))
+    return out
