@@ -61,8 +61,8 @@ from torchrl.objectives import LossModule
 from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
 from glc_torchrl.models.graphs import (DESIRED_MODES, desired_from_td, gvm_inputs_from_td, observation_on_window,
                                       wrap_angle_t)
-from glc_torchrl.reference import interpolate_window
 from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
+from glc_torchrl.reference import interpolate_window
 
 __all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td"]
 
@@ -312,24 +312,26 @@ class GLCLoss(LossModule):
         delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps,
                                             self.steer_rate_limit_rad_s)
         delta = delta32.to(X.dtype)
-        x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
         wf = w.float()
         rates = [(delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s]
         if self.horizon_loss == "closed_loop":
             errs, rates = self._closed_loop(rows, X, delta32, throttle, brake)
             loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / len(errs)
             e = errs[-1]
-        elif self.horizon_loss == "every_step" and self.horizon_steps > 1:
-            H = self.horizon_steps
-            path, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, H, True)
-            points = [desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H) for j in range(1, H)]
-            errs = [self.position_error(y, X_j).float() for y, X_j in zip([*points, desired], path)]
-            loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / H
-            e = errs[-1]
-        else:
-            X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, self.horizon_steps)
-            e = self.position_error(desired, X_hat).float()
-            loss = _masked_smooth_l1(e, wf, n, self.beta)
+        else:  # the command held over the rollout
+            x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
+            if self.horizon_loss == "every_step" and self.horizon_steps > 1:
+                H = self.horizon_steps
+                path, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, H, True)
+                points = [desired_from_td(rows, "lookahead", self.t_s, self.lookahead_steps * j / H)
+                          for j in range(1, H)]
+                errs = [self.position_error(y, X_j).float() for y, X_j in zip([*points, desired], path)]
+                loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / H
+                e = errs[-1]
+            else:
+                X_hat, _ = self._gvm(x, ea, X, delta, throttle, brake, rows["params"], self.t_s, self.horizon_steps)
+                e = self.position_error(desired, X_hat).float()
+                loss = _masked_smooth_l1(e, wf, n, self.beta)
         if self.rate_weight > 0.0:
             loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
                                                  for r in rates) / len(rates)
