@@ -19,6 +19,7 @@ from envs.perturbations import PERTURB_KEY, PerturbationError, kinds_in, weight
 from envs.plants.base import Plant
 from glc_torchrl.reference import REF_COLUMNS, ReferenceTrajectory
 from glc_torchrl.models.bicycle import STEER_LIMIT_RAD
+from glc_torchrl.models.graphs import body_points_world, wheel_offsets_body
 from glc_torchrl.tracks import Track, project, project_near, wrap_angle
 
 #: ``td["terminated_reason"]`` codes.
@@ -465,17 +466,11 @@ class TrackEnv(EnvBase):
     def _geometry(self, x, y, psi, wheelbase, track_front, track_rear, prev_s) -> dict:
         """Frenet coordinates of CW, the front axle and the four wheels of cars at (x, y, psi), each
         on its row's track, and what the track and the reference say at CW's s."""
-        c, s_ = torch.cos(psi), torch.sin(psi)
-        half_l = 0.5 * wheelbase
-        half_tf = 0.5 * track_front
-        half_tr = 0.5 * track_rear
-        zero = torch.zeros_like(half_l)
+        zero = torch.zeros_like(wheelbase)
         # Points projected together: CW, front axle, FL, FR, RL, RR.
-        lon = torch.stack([zero, half_l, half_l, half_l, -half_l, -half_l], dim=-1)
-        lat = torch.stack([zero, zero, half_tf, -half_tf, half_tr, -half_tr], dim=-1)
-        px = x.unsqueeze(-1) + lon * c.unsqueeze(-1) - lat * s_.unsqueeze(-1)
-        py = y.unsqueeze(-1) + lon * s_.unsqueeze(-1) + lat * c.unsqueeze(-1)
-        pts = torch.stack([px, py], dim=-1)  # [B, 6, 2]
+        cw_axle = torch.stack([torch.stack([zero, zero], dim=-1), torch.stack([0.5 * wheelbase, zero], dim=-1)], dim=-2)
+        offsets = torch.cat([cw_axle, wheel_offsets_body(wheelbase, track_front, track_rear)], dim=-2)
+        pts = body_points_world(x, y, psi, offsets)  # [B, 6, 2]
         g = self._by_track(self._project, pts, x, y, prev_s)
         half_lap = 0.5 * self.lap_length_m.unsqueeze(-1)
         ds_w = torch.remainder(g["s_w"] - g["s_cw"].unsqueeze(-1) + half_lap, 2 * half_lap) - half_lap

@@ -313,12 +313,12 @@ class GLCLoss(LossModule):
                                             self.steer_rate_limit_rad_s)
         delta = delta32.to(X.dtype)
         wf = w.float()
-        rates = [(delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s]
         if self.horizon_loss == "closed_loop":
             errs, rates = self._closed_loop(rows, X, delta32, throttle, brake)
             loss = sum(_masked_smooth_l1(ej, wf, n, self.beta) for ej in errs) / len(errs)
             e = errs[-1]
         else:  # the command held over the rollout
+            rates = [(delta32 - rows["prev_steer_cmd_rad"].float()) / self.t_s]
             x, ea = gvm_inputs_from_td(rows, delta, throttle, self.t_s, dtype=torch.float32)
             if self.horizon_loss == "every_step" and self.horizon_steps > 1:
                 H = self.horizon_steps

@@ -75,6 +75,7 @@ __all__ = [
     "GLC_SPEC",
     "make_glc_spec",
     "wheel_offsets_body",
+    "body_points_world",
     "wheel_distances",
     "gvm_graph_inputs",
     "glc_graph_inputs",
@@ -147,6 +148,14 @@ def wheel_offsets_body(wheelbase_m: Tensor, track_front_m: Tensor, track_rear_m:
     x = torch.stack([hx, hx, -hx, -hx], dim=-1)
     y = 0.5 * torch.stack([track_front_m, -track_front_m, track_rear_m, -track_rear_m], dim=-1)
     return torch.stack([x, y], dim=-1)
+
+
+def body_points_world(x: Tensor, y: Tensor, theta: Tensor, offsets_body: Tensor) -> Tensor:
+    """Points fixed to cars at (x, y, theta) [B] (m, rad), given in the body frame ``offsets_body``
+    [B, P, 2] (x forward, y left, relative to CW), in the world frame: [B, P, 2]."""
+    c, s = torch.cos(theta).unsqueeze(-1), torch.sin(theta).unsqueeze(-1)
+    ox, oy = offsets_body[..., 0], offsets_body[..., 1]
+    return torch.stack([x.unsqueeze(-1) + ox * c - oy * s, y.unsqueeze(-1) + ox * s + oy * c], dim=-1)
 
 
 def wheel_distances(wheelbase_m: Tensor, track_front_m: Tensor, track_rear_m: Tensor,
@@ -291,9 +300,7 @@ def observation_on_window(rows: Mapping, state: Tensor, prev_steer_rad: Tensor) 
     x, y, theta, v = state.unbind(-1)
     p = rows["params"]
     off = wheel_offsets_body(p["wheelbase_m"], p["track_front_m"], p["track_rear_m"]).to(state.dtype)  # [B, 4, 2]
-    c, s = torch.cos(theta).unsqueeze(-1), torch.sin(theta).unsqueeze(-1)
-    wheels = torch.stack([x.unsqueeze(-1) + off[..., 0] * c - off[..., 1] * s,
-                          y.unsqueeze(-1) + off[..., 0] * s + off[..., 1] * c], dim=-1)  # [B, 4, 2]
+    wheels = body_points_world(x, y, theta, off)
     points = torch.cat([torch.stack([x, y], dim=-1).unsqueeze(-2), wheels], dim=-2)  # CW, then the wheels
     s_p, d_p, h_p = project_on_window(rows["ref_window"].to(state.dtype), points)
     out = dict(rows)
