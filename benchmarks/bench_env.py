@@ -8,25 +8,33 @@ Prints medians over repeats of: the whole ``env.step`` (TorchRL's step: ``_step`
 the same input TensorDict each time, its "next" replaced), ``env.step`` followed by ``step_mdp``
 (a rollout's step), the plant step alone, the policy alone (ms), and env-steps/s of ``env.step``.
 With ``--compile`` a ``traceable`` plant's step and the observation run as one compiled graph
-(``TrackEnv(compile_observation=True)``). Runs on Kyalami from GLC_TRACKS_DIR.
+(``TrackEnv(compile_observation=True)``). As launch/run.py does, glibc keeps freed memory mapped
+(``glc_torchrl.allocator``; ``--return-freed-memory`` leaves it). Runs on Kyalami from GLC_TRACKS_DIR.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torchrl.envs.utils import step_mdp
 
-from envs.builders import make_perturbed_params
-from envs.plants import make_plant
-from envs.track_env import TrackEnv
-from glc_torchrl.controllers import compose, make_pid, make_stanley
-from glc_torchrl.reference import build_reference
-from glc_torchrl.tracks import load_track
-from glc_torchrl.vehicles import get_vehicle
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # this checkout's code, not the installed one (a worktree of an old commit)
+    sys.path.insert(0, str(ROOT))
+
+from envs.builders import make_perturbed_params  # noqa: E402
+from envs.plants import make_plant  # noqa: E402
+from envs.track_env import TrackEnv  # noqa: E402
+from glc_torchrl.allocator import keep_freed_memory  # noqa: E402
+from glc_torchrl.controllers import compose, make_pid, make_stanley  # noqa: E402
+from glc_torchrl.reference import build_reference  # noqa: E402
+from glc_torchrl.tracks import load_track  # noqa: E402
+from glc_torchrl.vehicles import get_vehicle  # noqa: E402
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -47,12 +55,15 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true",
                     help="env.compile (a traceable plant's step with the observation as one compiled graph) "
                          "and plant.compile (the plant's own compiled step, used where the env does not fuse)")
+    ap.add_argument("--return-freed-memory", action="store_true",
+                    help="leave glibc's malloc thresholds as they are (launch/run.py's run.keep_freed_memory=false)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    kept = False if args.return_freed_memory else keep_freed_memory()
     track = load_track(args.track)
     ref = build_reference(track)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, track {args.track}, "
-          f"compiled: {args.compile}")
+          f"compiled: {args.compile}, freed memory kept mapped (glibc): {kept}")
     print("| plant | B | env.step ms | env-steps/s | env.step + step_mdp ms | plant ms | policy ms | warm-up s |")
     print("|---|---|---|---|---|---|---|---|")
     for plant_name in args.plants:

@@ -8,13 +8,18 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from glc_torchrl.logging import McapRunLogger
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # this checkout's code, not the installed one (a worktree of an old commit)
+    sys.path.insert(0, str(ROOT))
+
+from glc_torchrl.logging import McapRunLogger  # noqa: E402
 
 
 def main() -> None:

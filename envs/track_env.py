@@ -269,9 +269,9 @@ class TrackEnv(EnvBase):
         # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
         progress = s0.clone()
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
-        no = torch.zeros(B, dtype=torch.bool, device=self.device)
-        start_end = {"reason": torch.zeros(B, dtype=torch.int64, device=self.device), "lap_done": no,
-                     "terminated": no, "truncated": no}
+        no = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        start_end = {"reason": torch.zeros(B, dtype=torch.int64, device=self.device), "lap_completed": no,
+                     "terminated": no, "truncated": no, "done": no}
         out = self._observe(state, params, progress, zeros, steps, zeros, start_end, self._initial_memory(params),
                             prev_s=s0)
         out.set("params", params)
@@ -346,7 +346,8 @@ class TrackEnv(EnvBase):
 
     def _termination(self, progress, true, finite, steps) -> dict:
         """Lap done, off track (|d| past the half width on its side plus the margin), non-finite,
-        truncated; the ``terminated_reason`` code and the reward -d^2."""
+        truncated; the ``terminated_reason`` code and the reward -d^2. The flags [B, 1], as the
+        TensorDict holds them (``reason`` [B])."""
         lap_done = progress >= self._lap_end_m
         d = true["lateral_error_m"]
         half_width = torch.where(d >= 0, true["width_left_m"], true["width_right_m"])
@@ -358,8 +359,9 @@ class TrackEnv(EnvBase):
         reason = torch.where(lap_done, LAP_COMPLETED, reason)
         reason = torch.where(off_track, OFF_TRACK, reason)
         reason = torch.where(non_finite, NON_FINITE, reason)
-        return {"lap_done": lap_done, "terminated": terminated, "truncated": truncated, "reason": reason,
-                "reward": -(d * d).unsqueeze(-1)}
+        return {"lap_completed": lap_done.unsqueeze(-1), "terminated": terminated.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1), "done": (terminated | truncated).unsqueeze(-1),
+                "reason": reason, "reward": -(d * d).unsqueeze(-1)}
 
     # ------------------------------------------------------------------ perturbation channels
     def _kind_params(self, params: TensorDictBase, kind: str) -> TensorDictBase:
@@ -441,13 +443,6 @@ class TrackEnv(EnvBase):
         return plant_params
 
     # ------------------------------------------------------------------ helpers
-    def _done_entries(self, terminated: torch.Tensor, truncated: torch.Tensor) -> dict:
-        return {
-            "terminated": terminated.unsqueeze(-1),
-            "truncated": truncated.unsqueeze(-1),
-            "done": (terminated | truncated).unsqueeze(-1),
-        }
-
     def _by_track(self, fn: Callable, *rows: torch.Tensor) -> dict:
         """``fn(track, reference, *rows)`` (a dict of row-first tensors) for every row on its own track:
         one call for the rows of each track, merged back into batch order."""
@@ -577,10 +572,10 @@ class TrackEnv(EnvBase):
             "t_s": t,
             "step_count": steps,
             "terminated_reason": end["reason"],
-            "lap_completed": end["lap_done"].unsqueeze(-1),
+            "lap_completed": end["lap_completed"],
             "plant_state": state,
             "truth": TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device),
-            **self._done_entries(end["terminated"], end["truncated"]),
+            "terminated": end["terminated"], "truncated": end["truncated"], "done": end["done"],
         }
         if "reward" in end:
             data["reward"] = end["reward"]

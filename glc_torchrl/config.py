@@ -126,6 +126,9 @@ class RunConfig:
     # online learners that update after every step set 1.
     steps_per_batch: int = in_range(20, "[1, 100000]")
     num_threads: int = in_range(1, "[1, 1024]")  # torch intra-op threads
+    # glibc: freed memory stays mapped for the next step's buffers (glc_torchrl/allocator.py; a third
+    # of a compiled B = 4096 env step was page faults without it)
+    keep_freed_memory: bool = True
     progress: bool = True
 
 

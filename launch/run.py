@@ -36,6 +36,7 @@ from envs.builders import make_env, make_perturbed_params, make_plant, make_poli
 from envs.perturbations import from_config, label_of  # noqa: E402
 from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
 from envs.track_env import TERMINATION_REASONS  # noqa: E402
+from glc_torchrl.allocator import keep_freed_memory  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
 from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
 from glc_torchrl.validation import ConfigValueError  # noqa: E402
@@ -102,6 +103,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     check_fresh_dir(out)  # and a folder that holds another run's outputs
     torch.manual_seed(cfg.run.seed)
     torch.set_num_threads(max(1, int(cfg.run.num_threads)))
+    if cfg.run.keep_freed_memory:
+        keep_freed_memory()  # process-wide, glibc only (glc_torchrl/allocator.py)
 
     world = make_world(cfg)  # tracks, references, rows (batched mode: the cells of run.rows)
     plant = make_plant(cfg.plant)
@@ -119,7 +122,8 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     collector = OneFrameDriver(env, policy) if learners else make_collector(env, policy, cfg.run.steps_per_batch)
     # streamed as the lap runs; a batched run writes each row's run.mcap at the end instead
     mcap = _open_mcap(cfg, out, world.tracks[0]) if cfg.logger.mcap and not world.cells else None
-    recorder = _Recorder(B, [c.kind for c in env.perturbations])
+    recorder = _Recorder(B, [c.kind for c in env.perturbations],
+                         frames_per_flush=cfg.run.steps_per_batch if learners else 1)
     interrupt: RunInterrupted | None = None
     error: Exception | None = None
     # the loop's own parts (the policy times itself; the Collector calls it once before the loop)
@@ -152,8 +156,13 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
         try:
             collector.shutdown()
         finally:
-            if mcap is not None:
-                mcap.close()
+            try:
+                t1 = time.perf_counter()
+                recorder.flush(mcap)  # the frames still held: into the MCAP before it closes
+                loop_s["record"] += time.perf_counter() - t1
+            finally:
+                if mcap is not None:
+                    mcap.close()
         wall_s = time.perf_counter() - t_start
         loop_s["env_compile"] = env.compile_s - env_compile_before_s
         results = _write_outputs(cfg, out, env, recorder, policy, wall_s, interrupt, error, world, loop_s)
@@ -196,16 +205,19 @@ def make_collector(env, policy, steps_per_batch: int):
 
     B, steps_per_batch = env.batch_size[0], max(1, int(steps_per_batch))
     batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
+    # no trajectory ids: nothing here reads them, and their update is part of the Collector's step
     return Collector(env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
-                     reset_at_each_iter=False, auto_register_policy_transforms=False)
+                     reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False)
 
 
 class OneFrameDriver:
-    """Batches of one frame per row ([B, 1], as a Collector with ``frames_per_batch = B`` gives them)
-    from ``env.step_and_maybe_reset`` and the policy, without a Collector: at one frame per batch
-    the Collector stacks every key of the frame into its buffers and copies them out again, which
-    costs more than the env step itself (benchmarks/bench_lap.py). The same calls in the same order
-    as the Collector's rollout: policy (without autograd), step, reset of done rows."""
+    """Batches of one frame per row from ``env.step_and_maybe_reset`` and the policy, without a
+    Collector: at one frame per batch the Collector stacks every key of the frame into its buffers
+    and copies them out again, which costs more than the env step itself (benchmarks/bench_lap.py).
+    The same calls in the same order as the Collector's rollout: policy (without autograd), step,
+    reset of done rows. A batch is the env's own [B] TensorDict (its consumers, the learners'
+    ``read_rows`` and the recorder, read [B] and [B, T] alike): giving it the Collector's [B, 1]
+    shape would unsqueeze each of its ~100 leaves every step."""
 
     def __init__(self, env, policy):
         self.env, self.policy = env, policy
@@ -217,7 +229,7 @@ class OneFrameDriver:
             with torch.no_grad():
                 td = self.policy(td)
             out, td = self.env.step_and_maybe_reset(td)
-            yield out.unsqueeze(-1)
+            yield out
 
     def shutdown(self) -> None:
         pass
@@ -231,37 +243,68 @@ class _Recorder:
     KEYS_TRUTH = ("frenet_s_m", "pose", "speed_m_s", "lateral_error_m", "heading_error_rad", "curvature_1_m")
     KEYS_NEXT = ("t_s", "steer_applied_rad", "desired", "terminated_reason", "done")
 
-    def __init__(self, batch: int, perturbation_kinds: list[str] = ()):
+    def __init__(self, batch: int, perturbation_kinds: list[str] = (), frames_per_flush: int = 1):
         self.batch = batch
         self.kinds = list(perturbation_kinds)  # their weights w(t) per step: trace columns perturb_<kind>
         self.chunks: list[dict[str, np.ndarray]] = []
         self.length = np.full(batch, -1, dtype=np.int64)  # steps kept per row (-1: not done yet)
         self.steps_seen = 0
+        #: frames held as tensors before they are converted and logged together: a one-frame batch
+        #: (OneFrameDriver, whose frames are fresh tensors) pays the conversion once per this many.
+        #: 1 for the Collector, whose batch is a buffer it writes again.
+        self.frames_per_flush = max(1, int(frames_per_flush))
+        self._pending: list[dict[str, torch.Tensor]] = []
+        self._pending_frames = 0
+        self.steps_logged = 0
 
     @property
     def all_done(self) -> bool:
         return bool((self.length >= 0).all())
 
     def add(self, batch, mcap) -> int:
-        td = batch.reshape(self.batch, -1) if batch.batch_dims == 1 else batch
-        chunk = {k: td.get(k).detach().cpu().numpy() for k in self.KEYS_ROOT}
-        nxt = td.get("next")
-        chunk.update({k: nxt.get(k).detach().cpu().numpy() for k in self.KEYS_NEXT})
-        chunk.update({k: nxt.get(("truth", k)).detach().cpu().numpy() for k in self.KEYS_TRUTH})
-        chunk.update({f"perturb_{k}": nxt.get(("perturb_weight", k)).detach().cpu().numpy() for k in self.kinds})
-        T = chunk["t_s"].shape[1]
-        done = chunk["done"].reshape(self.batch, T)
-        for i in range(self.batch):
-            if self.length[i] < 0 and done[i].any():
-                self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
-        if mcap is not None:
-            _log_chunk(mcap, chunk, 0, self.steps_seen, self.length[0] if self.length[0] >= 0 else self.steps_seen + T)
-        self.chunks.append(chunk)
+        """``batch``: [B, T] (a Collector's) or [B], one frame per row (``OneFrameDriver``'s)."""
+        # [B, T, ...]: only the recorded entries get the time dimension, not the whole frame
+        get = (lambda src, key: src.get(key).unsqueeze(1)) if batch.batch_dims == 1 else \
+            (lambda src, key: src.get(key))
+        nxt = batch.get("next")
+        truth = nxt.get("truth")
+        frame = {k: get(batch, k) for k in self.KEYS_ROOT}
+        frame.update({k: get(nxt, k) for k in self.KEYS_NEXT})
+        frame.update({k: get(truth, k) for k in self.KEYS_TRUTH})
+        if self.kinds:
+            weights = nxt.get("perturb_weight")
+            frame.update({f"perturb_{k}": get(weights, k) for k in self.kinds})
+        T = frame["t_s"].shape[1]
+        done = frame["done"].reshape(self.batch, T)
+        if done.any():
+            done = done.cpu().numpy()
+            for i in range(self.batch):
+                if self.length[i] < 0 and done[i].any():
+                    self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
+        self._pending.append(frame)
+        self._pending_frames += T
         self.steps_seen += T
+        if self._pending_frames >= self.frames_per_flush or self.all_done:
+            self.flush(mcap)
         return T
+
+    def flush(self, mcap) -> None:
+        """The held frames converted into one chunk and, row 0, logged to ``mcap``."""
+        if not self._pending:
+            return
+        frames, self._pending, self._pending_frames = self._pending, [], 0
+        chunk = {k: (frames[0][k] if len(frames) == 1 else torch.cat([f[k] for f in frames], dim=1))
+                 .detach().cpu().numpy() for k in frames[0]}
+        T = chunk["t_s"].shape[1]
+        if mcap is not None:
+            _log_chunk(mcap, chunk, 0, self.steps_logged,
+                       self.length[0] if self.length[0] >= 0 else self.steps_logged + T)
+        self.chunks.append(chunk)
+        self.steps_logged += T
 
     def log_row(self, mcap, row: int) -> None:
         """Row ``row``'s kept steps into ``mcap`` (a batched run's per-row MCAP, written at the end)."""
+        self.flush(None)
         seen = 0
         limit = self.length[row] if self.length[row] >= 0 else self.steps_seen
         for chunk in self.chunks:
@@ -269,6 +312,7 @@ class _Recorder:
             seen += chunk["t_s"].shape[1]
 
     def trace(self, row: int) -> dict[str, np.ndarray]:
+        self.flush(None)
         if not self.chunks:
             return {k: np.zeros(0) for k in ("t", "lateral_error_m")} | {"_empty": True}
         cat = {k: np.concatenate([c[k][row] for c in self.chunks], axis=0) for k in self.chunks[0]}

@@ -1,7 +1,10 @@
+import pytest
 import torch
 from tensordict import TensorDict
 
 from glc_torchrl.controllers import compose, make_pid, make_stanley
+from glc_torchrl.controllers.pid import FLOAT_PATH_MAX_B
+from numerics import assert_close_across_paths
 
 
 def _td(**kw):
@@ -40,6 +43,24 @@ def test_pid_throttle_brake_and_antiwindup():
     td.set("step_count", torch.tensor([0, 5]))
     pid(td)
     assert pid.module._integral[0] == 0.0
+
+
+@pytest.mark.parametrize("kd", [0.0, 0.2])
+def test_pid_float_rows_and_tensor_batch_agree(kd):
+    """A few rows run the law on python floats, a larger batch on tensors: the same law, the same
+    commands and integrals (to the rounding rule) over an episode with saturation and a reset."""
+    gen = torch.Generator().manual_seed(0)
+    big = FLOAT_PATH_MAX_B + 4
+    batch, rows = make_pid(kd=kd), make_pid(kd=kd)
+    for k in range(120):
+        ref = 5 + 25 * torch.rand(big, generator=gen, dtype=torch.float64)
+        speed = ref + (8 if k < 60 else 1) * torch.randn(big, generator=gen, dtype=torch.float64)
+        steps = torch.full((big,), k % 50)
+        out_b = batch(_td(ref_speed_m_s=ref, speed_m_s=speed, step_count=steps))
+        out_r = rows(_td(ref_speed_m_s=ref[:3], speed_m_s=speed[:3], step_count=steps[:3]))
+        for key in ("throttle", "brake"):
+            assert_close_across_paths(out_r[key], out_b[key][:3], steps=k + 1, msg=f"{key} at step {k}")
+    assert_close_across_paths(rows.module._integral, batch.module._integral[:3], steps=120, msg="integral")
 
 
 def test_compose_keys():

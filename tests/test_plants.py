@@ -329,6 +329,27 @@ def test_batch_rows_independent_and_paths_agree(name):
                               msg="permuted batch")
 
 
+@pytest.mark.parametrize("name", TORCH_PLANTS)
+@pytest.mark.parametrize("b", [1, 24])
+def test_step_tensors_columns_and_stacked_agree(name, b):
+    """``step_tensors`` (a compiled env step's plant) takes the step on [B] columns up to
+    COLUMNS_MAX_B rows and on stacked [n, B] tensors above: both forms of one maths, eagerly here."""
+    plant = make_plant(name)
+    gen = torch.Generator().manual_seed(1)
+    params = make_params(["tesla_model3", "bmw_320i"], b)
+    state = plant.initial_state(torch.randn(b, 3, generator=gen, dtype=F64) * 10,
+                                torch.rand(b, generator=gen, dtype=F64) * 30, params)
+    action = torch.stack([torch.randn(b, generator=gen, dtype=F64) * 0.3, torch.rand(b, generator=gen, dtype=F64),
+                          (torch.rand(b, generator=gen, dtype=F64) - 0.7).clamp(min=0)], -1)
+    n = plant.n_substeps(DT, plant.max_substep_s, plant.substeps)
+    pmat = _common.params_matrix(params, plant.param_keys, F64)
+    stacked = plant._batched(plant._torch_core, state, action, pmat, DT, n)
+    columns = plant._batched(plant._column_core, state, action, pmat, DT, n)
+    assert_close_across_paths(columns, stacked, steps=STEP_STAGES, msg="columns")
+    assert_close_across_paths(plant.step_tensors(state, action, params, DT), plant.step(state, action, params, DT),
+                              steps=STEP_STAGES, msg="step_tensors")
+
+
 @pytest.mark.parametrize("name", ALL_PLANTS)
 def test_deterministic(name):
     plant = make_plant(name)

@@ -230,3 +230,52 @@ def test_batched_mode_rows_equal_one_job_per_cell(tmp_path, tracks_dir, controll
     assert all(r["status"] != "failed" for r in recs)
     with pytest.raises(ValueError, match="run.rows makes 2 cells but run.batch_size is 3"):
         run(_cfg([*base, "run.rows.perturb=[none,D1]", "run.batch_size=3"]), tmp_path / "bad")
+
+
+@pytest.mark.parametrize("max_steps, stop_after, length", [(47, None, [47, 47]), (100, 53, [-1, -1])])
+def test_recorder_holding_one_frame_batches_writes_what_it_writes_per_frame(tmp_path, tracks_dir, max_steps,
+                                                                           stop_after, length):
+    """Online learners' one-frame batches are held and converted 20 at a time (``frames_per_flush``):
+    the trace and the MCAP equal those of a recorder that converts every frame, for rows that end
+    (max_steps) and for a loop stopped between two flushes (an interrupt; run() flushes then)."""
+    import numpy as np
+    from mcap.reader import make_reader
+
+    from envs.builders import make_perturbed_params
+    from envs.plants import make_plant
+    from envs.track_env import TrackEnv
+    from glc_torchrl.controllers import compose, make_pid, make_stanley
+    from glc_torchrl.logging import McapRunLogger
+    from glc_torchrl.reference import build_reference
+    from glc_torchrl.tracks import load_track
+    from glc_torchrl.vehicles import get_vehicle
+    from launch.run import OneFrameDriver, _Recorder
+
+    track = load_track("procedural_f1_11")
+    env = TrackEnv(track, build_reference(track), make_plant("kinematic"),
+                   make_perturbed_params(get_vehicle("tesla_model3"), "none", 2), max_steps=max_steps)
+    driver = OneFrameDriver(env, compose(make_stanley(), make_pid()))
+    each, held = _Recorder(2, frames_per_flush=1), _Recorder(2, frames_per_flush=20)
+    logs = [McapRunLogger(tmp_path / f"{name}.mcap", track_xy_m=track.xy_m.numpy()) for name in ("each", "held")]
+    for n, batch in enumerate(driver):
+        each.add(batch, logs[0])
+        held.add(batch, logs[1])
+        if each.all_done or n + 1 == stop_after:
+            break
+    held.flush(logs[1])
+    for log in logs:
+        log.close()
+    assert each.steps_seen == held.steps_seen == (stop_after or max_steps) and held.length.tolist() == length
+    for row in (0, 1):
+        a, b = each.trace(row), held.trace(row)
+        assert a.keys() == b.keys()
+        for k in a:
+            assert np.array_equal(a[k], b[k]), k  # the same numbers, converted in another grouping
+
+    def messages(path):
+        with open(path, "rb") as f:
+            return [(channel.topic, message.log_time, message.data)
+                    for _, channel, message in make_reader(f).iter_messages()]
+
+    each_msgs, held_msgs = messages(tmp_path / "each.mcap"), messages(tmp_path / "held.mcap")
+    assert len(each_msgs) > 47 and each_msgs == held_msgs

@@ -43,6 +43,12 @@ MATH = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan,
 
 #: Up to this many rows (CPU, no autograd), the torch plants step row by row on python floats.
 MATH_PATH_MAX_B = 16
+#: Up to this many rows a compiled env step takes the plant's step on columns (``TorchPlant``).
+#: Compiled, the stacked form keeps every RK4 stage in a buffer of its own; the columns need none,
+#: but inductor recomputes their shared terms for each output. The env step with its observation,
+#: dynamic plant, torch.compile, 1 thread (2-core EPYC): B = 1 0.20 against 0.24 ms, B = 64 0.38
+#: both, B = 4096 11.8 against 8.5 ms.
+COLUMNS_MAX_B = 16
 
 
 def compile_requested(flag: bool | None) -> bool:
@@ -126,11 +132,14 @@ def use_math_path(state: torch.Tensor, compiled: bool = False) -> bool:
 
 
 class TorchPlant(Plant):
-    """A plant whose step is written once over ``ops``: ``_torch_core(state [n, B], action [3, B],
-    pmat [k, B], dt_s, n_sub)`` on tensors (component-major, see ``rk4_tensor``) and ``_row(s, a, p,
-    dt_s, n_sub)`` on python floats for a handful of cars (``use_math_path``); ``pmat`` rows are
+    """A plant whose step is written once over ``ops``, ``_step_columns(ops, s, a, p, dt_s, n_sub)``
+    on per-component columns: python floats for a handful of cars (``MATH``, ``_row``,
+    ``use_math_path``) or ``[B]`` tensors (``TORCH``, ``_column_core``). Batches take
+    ``_torch_core(state [n, B], action [3, B], pmat [k, B], dt_s, n_sub)``, the same maths on stacked
+    tensors (component-major, see ``rk4_tensor``: fewer, larger ops). ``pmat`` rows are
     ``param_keys``, ``n_sub`` from ``substeps`` / ``max_substep_s``. Its ``step_tensors`` is the
-    tensor path alone (``traceable``)."""
+    torch path alone (``traceable``), for a compiled graph: columns up to ``COLUMNS_MAX_B`` rows,
+    stacked above."""
 
     traceable = True
 
@@ -143,8 +152,20 @@ class TorchPlant(Plant):
     def _torch_core(self, state, action, pmat, dt_s: float, n_sub: int):
         raise NotImplementedError
 
-    def _row(self, s, a, p, dt_s: float, n_sub: int) -> list:
+    def _step_columns(self, ops, s, a, p, dt_s: float, n_sub: int) -> list:
+        """The next state's components from the state's ``s``, the action's ``a`` (steer command,
+        throttle, brake) and the parameters' ``p`` (``param_keys``): floats or ``[B]`` tensors."""
         raise NotImplementedError
+
+    def _row(self, s, a, p, dt_s: float, n_sub: int) -> list:
+        return self._step_columns(MATH, s, a, p, dt_s, n_sub)
+
+    def _column_core(self, state, action, pmat, dt_s: float, n_sub: int):
+        """``_torch_core`` on the components as ``[B]`` tensors, every op elementwise (a compiled
+        env step of few rows, ``COLUMNS_MAX_B``)."""
+        cols = self._step_columns(TORCH, list(state.unbind(0)), list(action.unbind(0)), list(pmat.unbind(0)),
+                                  dt_s, n_sub)
+        return torch.stack(cols, dim=0)
 
     def step(self, state, action, params, dt_s):
         n, pmat, action = self._inputs(state, action, params, dt_s)
@@ -154,7 +175,8 @@ class TorchPlant(Plant):
 
     def step_tensors(self, state, action, params, dt_s):
         n, pmat, action = self._inputs(state, action, params, dt_s)
-        return self._batched(self._torch_core, state, action, pmat, dt_s, n)
+        core = self._column_core if state.shape[0] <= COLUMNS_MAX_B else self._torch_core
+        return self._batched(core, state, action, pmat, dt_s, n)
 
     def _inputs(self, state, action, params, dt_s):
         n = self.n_substeps(dt_s, self.max_substep_s, self.substeps)

@@ -147,8 +147,8 @@ class DynamicPlant(C.TorchPlant):
         return torch.stack([pose[:, 0] - d * torch.cos(psi), pose[:, 1] - d * torch.sin(psi), psi, speed_m_s,
                             z, z, z], dim=-1)
 
-    def _row(self, s, a, p, dt_s, n_sub):
-        return _step_row(s, a, p, dt_s, n_sub)
+    def _step_columns(self, ops, s, a, p, dt_s, n_sub):
+        return _step_columns(ops, s, a, p, dt_s, n_sub)
 
     def observe(self, state, params):
         d = self._cw_offset(params, state.dtype)
@@ -178,11 +178,10 @@ class DynamicPlant(C.TorchPlant):
         return torch.cat([s, steer[None]], dim=0)
 
 
-def _step_row(s, a, p, dt_s, n_sub):
-    """The same step on python floats for one row."""
-    ops = C.MATH
+def _step_columns(ops, s, a, p, dt_s, n_sub):
+    """The same step on the components: python floats for one row (``MATH``) or ``[B]`` tensors."""
     h = dt_s / n_sub
-    k = _constants(ops, a[0], C._clamp_f(a[1], 0.0, 1.0), C._clamp_f(a[2], 0.0, 1.0), p, h)
+    k = _constants(ops, a[0], ops.clamp(a[1], 0.0, 1.0), ops.clamp(a[2], 0.0, 1.0), p, h)
     z = s[:6]
     steer = s[6]
     for _ in range(n_sub):

@@ -77,10 +77,10 @@ class KinematicPlant(C.TorchPlant):
         z = torch.zeros_like(speed_m_s)
         return torch.stack([pose[:, 0], pose[:, 1], pose[:, 2], speed_m_s, z], dim=-1)
 
-    def _row(self, s, a, p, dt_s, n_sub):
-        thr = C._clamp_f(a[1], 0.0, 1.0)
-        brk = C._clamp_f(a[2], 0.0, 1.0)
-        s4, steer = _step_generic(C.MATH, s[:4], s[4], a[0], thr, brk, p, dt_s, n_sub, self.integrator == "rk4", False)
+    def _step_columns(self, ops, s, a, p, dt_s, n_sub):
+        thr = ops.clamp(a[1], 0.0, 1.0)
+        brk = ops.clamp(a[2], 0.0, 1.0)
+        s4, steer = _step_generic(ops, s[:4], s[4], a[0], thr, brk, p, dt_s, n_sub, self.integrator == "rk4", False)
         return [*s4, steer]
 
     def observe(self, state, params):

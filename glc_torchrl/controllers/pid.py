@@ -5,9 +5,16 @@ u = kp e + ki int(e) + kd de/dt (e = v_ref - v, m/s) is split into throttle = ma
 brake = max(-u, 0) * brake_gain. Anti-windup: the integral only accumulates while the command is
 not saturated in the direction of the error, and it is clamped to +-integral_limit. The integral
 (per env row) is reset on rows whose ``step_count`` is 0 (the first step of an episode).
+
+The law is written once (``_pid_law``) over a few operations, run on ``[B]`` tensors or, for up to
+``FLOAT_PATH_MAX_B`` rows on the CPU without autograd, row by row on python floats: at B = 1 a
+tensor op costs microseconds of dispatch, and the law is about twenty of them (0.08 ms a step on
+the 2-core EPYC, against about 0.01 ms on floats).
 """
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -15,6 +22,34 @@ from torch import nn
 
 PID_IN_KEYS = ["ref_speed_m_s", "speed_m_s", "step_count"]
 PID_OUT_KEYS = ["throttle", "brake"]
+#: Up to this many rows (CPU, no autograd), the law runs row by row on python floats.
+FLOAT_PATH_MAX_B = 16
+
+_TENSOR_OPS = SimpleNamespace(where=torch.where, clamp=torch.clamp, clamp_min=torch.clamp_min)
+_FLOAT_OPS = SimpleNamespace(where=lambda cond, a, b: a if cond else b,
+                             clamp=lambda x, lo, hi: hi if x > hi else (lo if x < lo else x),
+                             clamp_min=lambda x, lo: lo if x < lo else x)
+
+
+def _pid_law(ops, c: "PIDSpeedController", error, integral, prev_error, first):
+    """One update of the law: ``error`` = v_ref - v, the ``integral`` and ``prev_error`` of the last
+    step, ``first`` (a new episode). Floats (``_FLOAT_OPS``) or ``[B]`` tensors (``_TENSOR_OPS``);
+    returns throttle, brake and the new integral."""
+    integral = ops.where(first, 0.0, integral)
+    p_term = c.kp * error
+    d_term = None
+    u_unsat = p_term + c.ki * integral
+    if c.kd != 0.0:
+        d_term = c.kd * ((error - ops.where(first, error, prev_error)) / c.dt_s)
+        u_unsat = u_unsat + d_term
+    # Conditional integration: stop integrating when saturated and the error pushes further
+    # (|u| >= 1 with u and the error of one sign).
+    saturated = (abs(u_unsat) >= 1.0) & (u_unsat * error > 0)
+    integral = ops.where(saturated, integral, integral + error * c.dt_s)
+    integral = ops.clamp(integral, -c.integral_limit, c.integral_limit)
+    u = p_term + c.ki * integral
+    u = ops.clamp(u if d_term is None else u + d_term, -1.0, 1.0)
+    return ops.clamp_min(u, 0.0), ops.clamp(u * -c.brake_gain, 0.0, 1.0), integral
 
 
 class PIDSpeedController(nn.Module):
@@ -35,25 +70,30 @@ class PIDSpeedController(nn.Module):
         self._prev_error = None
 
     def forward(self, ref_speed_m_s: torch.Tensor, speed_m_s: torch.Tensor, step_count: torch.Tensor):
+        if self._integral is None or self._integral.shape != ref_speed_m_s.shape:
+            self._integral = torch.zeros_like(ref_speed_m_s)
+            self._prev_error = (ref_speed_m_s - speed_m_s).detach()
+        if self._on_floats(ref_speed_m_s, speed_m_s):
+            errors = [r - v for r, v in zip(ref_speed_m_s.tolist(), speed_m_s.tolist())]
+            prev = self._prev_error.tolist() if self.kd != 0.0 else errors  # read only where kd != 0
+            rows = [_pid_law(_FLOAT_OPS, self, e, i, p, n == 0)
+                    for e, i, p, n in zip(errors, self._integral.tolist(), prev, step_count.tolist())]
+            like = dict(dtype=ref_speed_m_s.dtype, device=ref_speed_m_s.device)
+            throttle, brake, integral = (torch.tensor(col, **like) for col in zip(*rows))
+            self._integral = integral
+            if self.kd != 0.0:
+                self._prev_error = torch.tensor(errors, **like)
+            return throttle, brake
         error = ref_speed_m_s - speed_m_s
-        first = step_count == 0
-        if self._integral is None or self._integral.shape != error.shape:
-            self._integral = torch.zeros_like(error)
-            self._prev_error = error.clone()
-        integral = torch.where(first, torch.zeros_like(error), self._integral)
-        prev = torch.where(first, error, self._prev_error)
-        derivative = (error - prev) / self.dt_s
-        u_unsat = self.kp * error + self.ki * integral + self.kd * derivative
-        # Conditional integration: stop integrating when saturated and the error pushes further.
-        saturated = ((u_unsat >= 1.0) & (error > 0)) | ((u_unsat <= -1.0) & (error < 0))
-        integral = torch.where(saturated, integral, integral + error * self.dt_s)
-        integral = integral.clamp(-self.integral_limit, self.integral_limit)
-        u = (self.kp * error + self.ki * integral + self.kd * derivative).clamp(-1.0, 1.0)
+        throttle, brake, integral = _pid_law(_TENSOR_OPS, self, error, self._integral, self._prev_error,
+                                             step_count == 0)
         self._integral, self._prev_error = integral.detach(), error.detach()
-        throttle = u.clamp_min(0.0)
-        brake = (-u * self.brake_gain).clamp(0.0, 1.0)
         return throttle, brake
 
+    @staticmethod
+    def _on_floats(ref: torch.Tensor, speed: torch.Tensor) -> bool:
+        return (ref.dim() == 1 and ref.shape[0] <= FLOAT_PATH_MAX_B and ref.device.type == "cpu"
+                and not (torch.is_grad_enabled() and (ref.requires_grad or speed.requires_grad)))
 
 def make_pid(kp: float = 0.5, ki: float = 0.1, kd: float = 0.0, dt_s: float = 0.1,
              integral_limit: float = 5.0, brake_gain: float = 1.0) -> TensorDictModule:
