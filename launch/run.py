@@ -205,9 +205,12 @@ def make_collector(env, policy, steps_per_batch: int):
 
     B, steps_per_batch = env.batch_size[0], max(1, int(steps_per_batch))
     batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
-    # no trajectory ids: nothing here reads them, and their update is part of the Collector's step
+    # no trajectory ids: nothing here reads them, and their update is part of the Collector's step.
+    # The env's device for policy, env and storage: without one the Collector strips the device off
+    # its carrier and the env copies the whole TensorDict onto its device every step.
     return Collector(env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
-                     reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False)
+                     reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False,
+                     device=env.device)
 
 
 class OneFrameDriver:
