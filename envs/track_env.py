@@ -269,9 +269,10 @@ class TrackEnv(EnvBase):
         # out from s = 0 over more than two laps, so a start anywhere on the lap has them ahead.
         progress = s0.clone()
         steps = torch.zeros(B, dtype=torch.int64, device=self.device)
-        no = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
-        start_end = {"reason": torch.zeros(B, dtype=torch.int64, device=self.device), "lap_completed": no,
-                     "terminated": no, "truncated": no, "done": no}
+        start_end = {"reason": torch.zeros(B, dtype=torch.int64, device=self.device)}
+        # one tensor each: TorchRL may write a done flag in place
+        start_end.update({k: torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+                          for k in ("lap_completed", "terminated", "truncated", "done")})
         out = self._observe(state, params, progress, zeros, steps, zeros, start_end, self._initial_memory(params),
                             prev_s=s0)
         out.set("params", params)
