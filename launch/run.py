@@ -254,10 +254,9 @@ class _Recorder:
         self.steps_seen = 0
         #: frames held as tensors before they are converted and logged together: a one-frame batch
         #: (OneFrameDriver, whose frames are fresh tensors) pays the conversion once per this many.
-        #: 1 for the Collector, whose batch is a buffer it writes again.
+        #: 1 for the Collector, whose batches already hold run.steps_per_batch frames.
         self.frames_per_flush = max(1, int(frames_per_flush))
-        self._pending: list[dict[str, torch.Tensor]] = []
-        self._pending_frames = 0
+        self._pending: list[dict[str, torch.Tensor]] = []  # steps_seen - steps_logged frames
         self.steps_logged = 0
 
     @property
@@ -285,9 +284,8 @@ class _Recorder:
                 if self.length[i] < 0 and done[i].any():
                     self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
         self._pending.append(frame)
-        self._pending_frames += T
         self.steps_seen += T
-        if self._pending_frames >= self.frames_per_flush or self.all_done:
+        if self.steps_seen - self.steps_logged >= self.frames_per_flush or self.all_done:
             self.flush(mcap)
         return T
 
@@ -295,7 +293,7 @@ class _Recorder:
         """The held frames converted into one chunk and, row 0, logged to ``mcap``."""
         if not self._pending:
             return
-        frames, self._pending, self._pending_frames = self._pending, [], 0
+        frames, self._pending = self._pending, []
         chunk = {k: (frames[0][k] if len(frames) == 1 else torch.cat([f[k] for f in frames], dim=1))
                  .detach().cpu().numpy() for k in frames[0]}
         T = chunk["t_s"].shape[1]

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 
 from glc_torchrl.controllers import compose, make_pid, make_stanley
-from glc_torchrl.controllers.pid import FLOAT_PATH_MAX_B
+from glc_torchrl.ops import MATH_PATH_MAX_B
 from numerics import assert_close_across_paths
 
 
@@ -50,7 +50,7 @@ def test_pid_float_rows_and_tensor_batch_agree(kd):
     """A few rows run the law on python floats, a larger batch on tensors: the same law, the same
     commands and integrals (to the rounding rule) over an episode with saturation and a reset."""
     gen = torch.Generator().manual_seed(0)
-    big = FLOAT_PATH_MAX_B + 4
+    big = MATH_PATH_MAX_B + 4
     batch, rows = make_pid(kd=kd), make_pid(kd=kd)
     for k in range(120):
         ref = 5 + 25 * torch.rand(big, generator=gen, dtype=torch.float64)

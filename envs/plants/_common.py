@@ -1,6 +1,7 @@
-"""Shared pieces of the torch plants: ops namespaces, the steering actuator, integrator drivers.
+"""Shared pieces of the torch plants: the steering actuator, integrator drivers, the row runner.
 
-Each torch plant writes its per-step maths once, generic over an ``ops`` namespace, and runs it
+Each torch plant writes its per-step maths once, generic over an ``ops`` namespace
+(``glc_torchrl.ops``), and runs it
 either on ``[B]`` tensors (``TORCH``; batched, optionally ``torch.compile``d) or, for a handful of
 cars, on python floats row by row (``MATH``): at B = 1 eager torch costs ~3-5 us per op and a
 4-substep RK4 step needs ~1000 ops, while the same maths on floats is ~10x cheaper. Both paths
@@ -10,39 +11,13 @@ from __future__ import annotations
 
 import math
 import os
-from types import SimpleNamespace
 from typing import Callable, Sequence
 
 import torch
 
 from envs.plants.base import Plant
+from glc_torchrl.ops import MATH, MATH_PATH_MAX_B, TORCH, use_math_path  # noqa: F401  (the plants' ops)
 
-
-def _clamp_f(x: float, lo: float, hi: float) -> float:
-    # NaN passes through (comparisons are False), as torch.clamp does
-    return lo if x < lo else (hi if x > hi else x)
-
-
-def _tanh_f(x: float) -> float:
-    return math.tanh(x)
-
-
-TORCH = SimpleNamespace(sin=torch.sin, cos=torch.cos, tan=torch.tan, atan=torch.atan, tanh=torch.tanh,
-                        sqrt=torch.sqrt, exp=torch.exp, abs=torch.abs,
-                        clamp=lambda x, lo, hi: torch.clamp(x, lo, hi),
-                        clamp_min=lambda x, lo: torch.clamp(x, min=lo),
-                        minimum=torch.minimum,
-                        # 1 - exp(-h / tau): tau = 0 -> exp(-inf) = 0 -> 1 (no lag)
-                        lag_gain=lambda h, tau: 1.0 - torch.exp(-h / tau))
-MATH = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan, tanh=_tanh_f,
-                       sqrt=lambda x: math.sqrt(x) if x > 0.0 else (0.0 if x == 0.0 else math.nan),
-                       exp=lambda x: math.exp(x) if x > -745.0 else 0.0, abs=abs,
-                       clamp=_clamp_f, clamp_min=lambda x, lo: lo if x < lo else x,
-                       minimum=lambda a, b: b if b < a else a,
-                       lag_gain=lambda h, tau: 1.0 - math.exp(-h / tau) if tau > 0.0 else 1.0)
-
-#: Up to this many rows (CPU, no autograd), the torch plants step row by row on python floats.
-MATH_PATH_MAX_B = 16
 #: Up to this many rows a compiled env step takes the plant's step on columns (``TorchPlant``).
 #: Compiled, the stacked form keeps every RK4 stage in a buffer of its own; the columns need none,
 #: but inductor recomputes their shared terms for each output. The env step with its observation,
@@ -124,13 +99,6 @@ def run_rows(row_fn, state: torch.Tensor, action: torch.Tensor, pmat: torch.Tens
     return torch.tensor(out, dtype=state.dtype, device=state.device).reshape(state.shape)
 
 
-def use_math_path(state: torch.Tensor, compiled: bool = False) -> bool:
-    """Small CPU batches without autograd take the python-float path, compiled or not: at B = 1 it
-    measured 0.10 ms per dynamic step against 0.15 ms for the compiled kernel and ~2 ms eager torch."""
-    return (state.shape[0] <= MATH_PATH_MAX_B and state.device.type == "cpu"
-            and not (torch.is_grad_enabled() and state.requires_grad))
-
-
 class TorchPlant(Plant):
     """A plant whose step is written once over ``ops``, ``_step_columns(ops, s, a, p, dt_s, n_sub)``
     on per-component columns: python floats for a handful of cars (``MATH``, ``_row``,
@@ -169,7 +137,7 @@ class TorchPlant(Plant):
 
     def step(self, state, action, params, dt_s):
         n, pmat, action = self._inputs(state, action, params, dt_s)
-        if use_math_path(state, self.compiled):
+        if use_math_path(state):
             return run_rows(lambda s, a, p: self._row(s, a, p, float(dt_s), n), state, action, pmat)
         return self._batched(self._core, state, action, pmat, dt_s, n)
 

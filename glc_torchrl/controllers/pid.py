@@ -6,34 +6,27 @@ brake = max(-u, 0) * brake_gain. Anti-windup: the integral only accumulates whil
 not saturated in the direction of the error, and it is clamped to +-integral_limit. The integral
 (per env row) is reset on rows whose ``step_count`` is 0 (the first step of an episode).
 
-The law is written once (``_pid_law``) over a few operations, run on ``[B]`` tensors or, for up to
-``FLOAT_PATH_MAX_B`` rows on the CPU without autograd, row by row on python floats: at B = 1 a
+The law is written once (``_pid_law``) over ``glc_torchrl.ops``, run on ``[B]`` tensors or, for up
+to ``MATH_PATH_MAX_B`` rows on the CPU without autograd, row by row on python floats: at B = 1 a
 tensor op costs microseconds of dispatch, and the law is about twenty of them (0.08 ms a step on
 the 2-core EPYC, against about 0.01 ms on floats).
 """
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from glc_torchrl.ops import MATH, TORCH, use_math_path
+
 PID_IN_KEYS = ["ref_speed_m_s", "speed_m_s", "step_count"]
 PID_OUT_KEYS = ["throttle", "brake"]
-#: Up to this many rows (CPU, no autograd), the law runs row by row on python floats.
-FLOAT_PATH_MAX_B = 16
-
-_TENSOR_OPS = SimpleNamespace(where=torch.where, clamp=torch.clamp, clamp_min=torch.clamp_min)
-_FLOAT_OPS = SimpleNamespace(where=lambda cond, a, b: a if cond else b,
-                             clamp=lambda x, lo, hi: hi if x > hi else (lo if x < lo else x),
-                             clamp_min=lambda x, lo: lo if x < lo else x)
 
 
 def _pid_law(ops, c: "PIDSpeedController", error, integral, prev_error, first):
     """One update of the law: ``error`` = v_ref - v, the ``integral`` and ``prev_error`` of the last
-    step, ``first`` (a new episode). Floats (``_FLOAT_OPS``) or ``[B]`` tensors (``_TENSOR_OPS``);
+    step, ``first`` (a new episode). Floats (``MATH``) or ``[B]`` tensors (``TORCH``);
     returns throttle, brake and the new integral."""
     integral = ops.where(first, 0.0, integral)
     p_term = c.kp * error
@@ -73,10 +66,10 @@ class PIDSpeedController(nn.Module):
         if self._integral is None or self._integral.shape != ref_speed_m_s.shape:
             self._integral = torch.zeros_like(ref_speed_m_s)
             self._prev_error = (ref_speed_m_s - speed_m_s).detach()
-        if self._on_floats(ref_speed_m_s, speed_m_s):
+        if ref_speed_m_s.dim() == 1 and use_math_path(ref_speed_m_s, speed_m_s):
             errors = [r - v for r, v in zip(ref_speed_m_s.tolist(), speed_m_s.tolist())]
             prev = self._prev_error.tolist() if self.kd != 0.0 else errors  # read only where kd != 0
-            rows = [_pid_law(_FLOAT_OPS, self, e, i, p, n == 0)
+            rows = [_pid_law(MATH, self, e, i, p, n == 0)
                     for e, i, p, n in zip(errors, self._integral.tolist(), prev, step_count.tolist())]
             like = dict(dtype=ref_speed_m_s.dtype, device=ref_speed_m_s.device)
             throttle, brake, integral = (torch.tensor(col, **like) for col in zip(*rows))
@@ -85,15 +78,11 @@ class PIDSpeedController(nn.Module):
                 self._prev_error = torch.tensor(errors, **like)
             return throttle, brake
         error = ref_speed_m_s - speed_m_s
-        throttle, brake, integral = _pid_law(_TENSOR_OPS, self, error, self._integral, self._prev_error,
+        throttle, brake, integral = _pid_law(TORCH, self, error, self._integral, self._prev_error,
                                              step_count == 0)
         self._integral, self._prev_error = integral.detach(), error.detach()
         return throttle, brake
 
-    @staticmethod
-    def _on_floats(ref: torch.Tensor, speed: torch.Tensor) -> bool:
-        return (ref.dim() == 1 and ref.shape[0] <= FLOAT_PATH_MAX_B and ref.device.type == "cpu"
-                and not (torch.is_grad_enabled() and (ref.requires_grad or speed.requires_grad)))
 
 def make_pid(kp: float = 0.5, ki: float = 0.1, kd: float = 0.0, dt_s: float = 0.1,
              integral_limit: float = 5.0, brake_gain: float = 1.0) -> TensorDictModule:
