@@ -174,6 +174,8 @@ class GLCConfig(ControllerConfig):
     # end: the error after the H-step rollout | every_step: at each of its H steps | closed_loop: at each
     # step of a rollout that evaluates the GLC again at each predicted state
     horizon_loss: Optional[str] = None
+    # mean: the rate term averages the rollout's H steering rates | max: it takes each row's largest
+    rate_reduce: Optional[str] = None
     hidden_dim: int = in_range(32, "[1, 4096]")
     heads: int = in_range(2, "[1, 64]")
     num_layers: int = in_range(2, "[1, 64]")

@@ -219,6 +219,9 @@ class GVMLoss(LossModule):
 
 #: where along the GLC loss's GVM rollout the error is taken (``GLCLoss(horizon_loss=)``)
 HORIZON_LOSSES = ("end", "every_step", "closed_loop")
+#: how the rate term reduces the rollout's H steering rates per row (``GLCLoss(rate_reduce=)``): their
+#: mean, or the largest, so one sharp command among H smooth ones is not diluted H-fold
+RATE_REDUCTIONS = ("mean", "max")
 
 
 class GLCLoss(LossModule):
@@ -229,7 +232,8 @@ class GLCLoss(LossModule):
 
     def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0, error: str = "xy",
                  desired: str = "algorithm1", lookahead_steps: float = 1.0, rate_weight: float = 0.0,
-                 horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0, horizon_loss: str = "end"):
+                 horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0, horizon_loss: str = "end",
+                 rate_reduce: str = "mean"):
         super().__init__()
         if error not in GLC_ERRORS:
             raise ValueError(f"GLCLoss: error must be one of {GLC_ERRORS}, got {error!r}")
@@ -253,6 +257,9 @@ class GLCLoss(LossModule):
             raise ValueError(f"GLCLoss: horizon_loss={horizon_loss!r} needs desired='lookahead' (a reference point "
                              f"per step of the rollout), got desired={desired!r}")
         self.horizon_loss = horizon_loss
+        if rate_reduce not in RATE_REDUCTIONS:
+            raise ValueError(f"GLCLoss: rate_reduce must be one of {RATE_REDUCTIONS}, got {rate_reduce!r}")
+        self.rate_reduce = rate_reduce
         self.steer_rate_limit_rad_s = float(steer_rate_limit_rad_s)
         self.glc = glc
         self.gvm = gvm
@@ -333,8 +340,12 @@ class GLCLoss(LossModule):
                 e = self.position_error(desired, X_hat).float()
                 loss = _masked_smooth_l1(e, wf, n, self.beta)
         if self.rate_weight > 0.0:
-            loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
-                                                 for r in rates) / len(rates)
+            if self.rate_reduce == "max":  # per row, the rollout's sharpest command
+                peak = torch.stack(rates).abs().amax(dim=0)
+                loss = loss + self.rate_weight * _masked_smooth_l1(peak.unsqueeze(-1), wf, n, self.beta)
+            else:
+                loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
+                                                     for r in rates) / len(rates)
         return _out({
             "loss_glc": loss,
             "position_error_m": _masked_mean(e.detach().norm(dim=-1), wf, n),

@@ -507,3 +507,23 @@ def test_closed_loop_horizon_loss_reevaluates_the_glc_along_the_rollout(stadium_
     assert float(rated["loss_glc"]) > float(five["loss_glc"])
     with pytest.raises(ValueError, match="needs desired='lookahead'"):
         GLCLoss(glc, gvm, 0.1, horizon_steps=3, horizon_loss="closed_loop")
+
+
+def test_rate_reduce_max_takes_each_rows_sharpest_command(stadium_track):
+    """``rate_reduce="max"``: the rate term takes each row's largest |rate| of the rollout's H commands,
+    which is at least their mean term (smooth L1 grows with |rate|); with one command the two agree."""
+    ro = _stream(stadium_track, 20)
+    gvm, glc = _nets()
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=5.0, horizon_loss="closed_loop")
+
+    def loss(**extra):
+        return float(GLCLoss(glc, gvm, 0.1, **kw, **extra)(ro)["loss_glc"])
+
+    base = loss(horizon_steps=5)
+    mean, peak = loss(horizon_steps=5, rate_weight=1.0), loss(horizon_steps=5, rate_weight=1.0, rate_reduce="max")
+    assert peak > mean > base
+    one_mean = loss(horizon_steps=1, rate_weight=1.0)
+    one_peak = loss(horizon_steps=1, rate_weight=1.0, rate_reduce="max")
+    assert one_peak == pytest.approx(one_mean, rel=1e-6)
+    with pytest.raises(ValueError, match="rate_reduce"):
+        GLCLoss(glc, gvm, 0.1, rate_reduce="median", **kw)

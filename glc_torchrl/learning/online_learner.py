@@ -128,7 +128,7 @@ class OnlineGLCLearner:
             position RMSE (m) exceeds it (0 = always, the paper's runs); a float or E floats.
         train_gvm, train_glc: False freezes that network (losses are still computed and returned).
         glc_error, desired, lookahead_steps, rate_weight, horizon_steps, steer_rate_limit_rad_s,
-            horizon_loss: ``GLCLoss``'s.
+            horizon_loss, rate_reduce: ``GLCLoss``'s.
         glc_loss: the GLC's LossModule class (a subclass of ``GLCLoss`` for another error, e.g.
             one overriding ``position_error``).
         compile: run the online step and the policy forward through ``torch.compile``.
@@ -139,19 +139,22 @@ class OnlineGLCLearner:
                  gvm_epsilon: float | Sequence[float] = 0.0, train_gvm: bool = True, train_glc: bool = True,
                  glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
                  rate_weight: float = 0.0, horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0,
-                 horizon_loss: str = "end", glc_loss: type[GLCLoss] = GLCLoss, compile: bool = False):
+                 horizon_loss: str = "end", rate_reduce: str = "mean", glc_loss: type[GLCLoss] = GLCLoss,
+                 compile: bool = False):
         if int(num_learners) < 1:
             raise ValueError(f"num_learners must be >= 1, got {num_learners!r}")
         self.E = int(num_learners)
         self.t_s = float(t_s)
         self.settings = dict(glc_error=glc_error, desired=desired, lookahead_steps=float(lookahead_steps),
                              rate_weight=float(rate_weight), horizon_steps=int(horizon_steps),
-                             steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss))
+                             steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss),
+                             rate_reduce=str(rate_reduce))
         gvm, glc = copy.deepcopy(gvm), copy.deepcopy(glc)
         self.gvm_loss = GVMLoss(gvm, t_s)
         self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error, desired=desired, lookahead_steps=lookahead_steps,
                                 rate_weight=rate_weight, horizon_steps=horizon_steps,
-                                steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss))
+                                steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss),
+                                rate_reduce=str(rate_reduce))
         self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps), float(steer_rate_limit_rad_s))
         self._nets = {"gvm": gvm, "glc": glc}
         self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
