@@ -55,13 +55,15 @@ def _env(track, rows, plant="kinematic", **kw):
     return TrackEnv(track, build_reference(track), make_plant(plant), params, seed=0, start_s_m=20.0, **kw)
 
 
-def _learner(variant, E=1, seed=0, loss=GLCLoss, compile=False):
-    v = GLC_VARIANTS[variant]
+def _learner(variant, E=1, seed=0, loss=GLCLoss, compile=False, **settings):
+    """A fresh learner of ``variant``'s settings, any of them replaced by ``settings``."""
+    v = {**GLC_VARIANTS[variant], **settings}
     torch.manual_seed(seed)
     gvm, glc = GraphVehicleModel(bias=v["gvm_bias"], frame=v["gvm_frame"]), GraphLateralController()
     return OnlineGLCLearner(gvm, glc, 0.1, num_learners=E, lr_glc=1e-3, glc_error=v["error"], desired=v["desired"],
                             lookahead_steps=v["lookahead_steps"], rate_weight=v["rate_weight"],
-                            horizon_steps=v["horizon_steps"], glc_loss=loss, compile=compile)
+                            horizon_steps=v["horizon_steps"], horizon_loss=v["horizon_loss"],
+                            rate_reduce=v["rate_reduce"], glc_loss=loss, compile=compile)
 
 
 @pytest.fixture(scope="module")
@@ -350,17 +352,23 @@ def test_a_toy_glc_error_compiled_equals_eager(stadium_track):
     _assert_toy_runs_agree(runs, "compiled")
 
 
+#: the closed-loop rollout (the GLC re-evaluated at each predicted state) with its peak rate term,
+#: at a short horizon to keep the compile short
+CLOSED_LOOP = dict(horizon_loss="closed_loop", horizon_steps=2, lookahead_steps=2.0, rate_reduce="max")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("E", [1, 3])
-def test_compiled_gradients_equal_eager_gradients(stadium_track, E):
+@pytest.mark.parametrize("E,settings", [(1, {}), (3, {}), pytest.param(1, CLOSED_LOOP, id="1-closed_loop")])
+def test_compiled_gradients_equal_eager_gradients(stadium_track, E, settings):
     """One call of the compiled online step against the eager one, gradients element by element,
-    for one learner and for three (a toy error: the GLC loss of a subclass). Weights after Adam
-    cannot show a wrong gradient (Adam's first steps are about lr x sign(g)); the first moment
-    after a first step can: it is (1 - beta1) g. One network steps at a time (``trained``), so
-    both paths take the GLC gradient through the same GVM."""
+    for one learner and for three (a toy error: the GLC loss of a subclass), and for the closed-loop
+    rollout. Weights after Adam cannot show a wrong gradient (Adam's first steps are about lr x
+    sign(g)); the first moment after a first step can: it is (1 - beta1) g. One network steps at a
+    time (``trained``), so both paths take the GLC gradient through the same GVM."""
     ro = _env(stadium_track, list(range(E)) if E > 1 else [0]).rollout(
         3, compose(StanleySine(), make_pid()), break_when_any_done=False)
-    eager, comp = _learner("improved", E=E, loss=ToyLoss), _learner("improved", E=E, loss=ToyLoss, compile=True)
+    eager = _learner("improved", E=E, loss=ToyLoss, **settings)
+    comp = _learner("improved", E=E, loss=ToyLoss, compile=True, **settings)
     batch = ro[:, 2:3] if E > 1 else ro[:, 2]
     rows = eager._rows(batch, None)
     for net, trained in (("gvm", [True, False]), ("glc", [False, True])):
@@ -375,10 +383,13 @@ def test_compiled_gradients_equal_eager_gradients(stadium_track, E):
         assert comp.compiled["update"].failed is None, comp.compiled["update"].failed
         (out_e, out_c), (g_e, g_c) = outs, grads
         assert bool(out_e[f"{net}_updated"].all()) and torch.equal(out_c[f"{net}_updated"], out_e[f"{net}_updated"])
+        # the closed loop evaluates the GLC and the GVM once per rollout step
+        h = settings.get("horizon_steps", 1) if net == "glc" else 1
         for e in range(E):
-            assert_close_across_paths(g_c[e], g_e[e], steps=GRAD_STAGES + 1, dtype=F32,
+            assert_close_across_paths(g_c[e], g_e[e], steps=h * GRAD_STAGES + 1, dtype=F32,
                                       scale=float(g_e[e].abs().max()), msg=f"{net} gradient of learner {e}")
-        assert_close_across_paths(out_c[net][f"loss_{net}"], out_e[net][f"loss_{net}"], steps=LOSS_STAGES, dtype=F32)
+        assert_close_across_paths(out_c[net][f"loss_{net}"], out_e[net][f"loss_{net}"], steps=h * LOSS_STAGES,
+                                  dtype=F32)
 
 
 class _Scaled:
