@@ -341,11 +341,9 @@ class GLCLoss(LossModule):
                 loss = _masked_smooth_l1(e, wf, n, self.beta)
         if self.rate_weight > 0.0:
             if self.rate_reduce == "max":  # per row, the rollout's sharpest command
-                peak = torch.stack(rates).abs().amax(dim=0)
-                loss = loss + self.rate_weight * _masked_smooth_l1(peak.unsqueeze(-1), wf, n, self.beta)
-            else:
-                loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
-                                                     for r in rates) / len(rates)
+                rates = [torch.stack(rates).abs().amax(dim=0)]
+            loss = loss + self.rate_weight * sum(_masked_smooth_l1(r.unsqueeze(-1), wf, n, self.beta)
+                                                 for r in rates) / len(rates)
         return _out({
             "loss_glc": loss,
             "position_error_m": _masked_mean(e.detach().norm(dim=-1), wf, n),

@@ -38,29 +38,25 @@ GLC_IN_KEYS = [
 GLC_OUT_KEYS = ["steer_cmd_rad"]
 
 
+#: variant settings added after checkpoints and results existed, with the value that reproduces the
+#: older behaviour (every preset's): at that value they stay out of the checkpoint hash (older files
+#: stay valid), and a results.json without them reads as that value
+LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean"}
+
 #: named presets of the GLC's open choices (``controller.variant``); see ARCHITECTURE.md
 GLC_VARIANTS: dict[str, dict[str, Any]] = {
     # the paper as printed: x-y error to Algorithm 1's point, multiplicative Gamma only
     "paper": dict(error="xy", desired="algorithm1", lookahead_steps=1.0, horizon_steps=1, rate_weight=0.0,
-                  gvm_bias=False, gvm_frame="global", steer_rate_limit_rad_s=0.0, horizon_loss="end",
-                  rate_reduce="mean"),
+                  gvm_bias=False, gvm_frame="global", **LATER_SETTING_DEFAULTS),
     # the paper with the error projected on the path normal
     "lateral": dict(error="lateral", desired="algorithm1", lookahead_steps=1.0, horizon_steps=1, rate_weight=0.0,
-                    gvm_bias=False, gvm_frame="global", steer_rate_limit_rad_s=0.0, horizon_loss="end",
-                    rate_reduce="mean"),
+                    gvm_bias=False, gvm_frame="global", **LATER_SETTING_DEFAULTS),
     # ours: smooth desired point H*v*t_s ahead reached by an H-step GVM rollout, steering-rate term,
     # additive GVM bias, GVM correction in the car's frame
     # (H = 3, weight 3e-3: chosen on full laps of the evaluation tracks, see docs/design_record.md)
     "improved": dict(error="lateral", desired="lookahead", lookahead_steps=3.0, horizon_steps=3, rate_weight=3.0e-3,
-                     gvm_bias=True, gvm_frame="body", steer_rate_limit_rad_s=0.0, horizon_loss="end",
-                     rate_reduce="mean"),
+                     gvm_bias=True, gvm_frame="body", **LATER_SETTING_DEFAULTS),
 }
-
-
-#: variant settings added after checkpoints and results existed, with the value that reproduces the
-#: older behaviour: at that value they stay out of the checkpoint hash (older files stay valid), and
-#: a results.json without them reads as that value
-LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean"}
 
 
 def resolve_variant(variant: str, **overrides: Any) -> dict[str, Any]:

@@ -151,10 +151,8 @@ class OnlineGLCLearner:
                              rate_reduce=str(rate_reduce))
         gvm, glc = copy.deepcopy(gvm), copy.deepcopy(glc)
         self.gvm_loss = GVMLoss(gvm, t_s)
-        self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error, desired=desired, lookahead_steps=lookahead_steps,
-                                rate_weight=rate_weight, horizon_steps=horizon_steps,
-                                steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss),
-                                rate_reduce=str(rate_reduce))
+        self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error,
+                                 **{k: v for k, v in self.settings.items() if k != "glc_error"})
         self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps), float(steer_rate_limit_rad_s))
         self._nets = {"gvm": gvm, "glc": glc}
         self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
