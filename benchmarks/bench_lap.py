@@ -10,8 +10,9 @@ or for online learners launch/run.py's OneFrameDriver ("outside the controller" 
 recorder; the per-step figures leave out the env's compile, printed beside them). Then the Collector alone: the same env driven by a
 policy that only writes a constant command, through the Collector at the run's frames per batch,
 at one frame per batch (online learners), and by a plain ``env.step`` / ``step_mdp`` loop; and
-PendulumEnv with a random policy through the Collector at the run's frames per batch. Tracks from
-GLC_TRACKS_DIR; one torch thread.
+PendulumEnv with a random policy through the Collector at the run's frames per batch, right before
+and right after the Stanley lap (the ratio is against their mean: the speed of a shared machine
+drifts between minutes). Tracks from GLC_TRACKS_DIR; one torch thread.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def _steps_per_s(env, policy, frames_per_batch: int, steps: int) -> float:
     # the options of launch/run.py's make_collector, for TrackEnv and PendulumEnv alike
     col = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * batches,
                     reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False,
-                    device=env.device)
+                    device=env.device, trust_policy=not any(True for _ in getattr(policy, "parameters", tuple)()))
     it = iter(col)
     next(it)  # the first batch pays the set-up
     t0 = time.perf_counter()
@@ -130,7 +131,12 @@ def main() -> None:
     fpb = int(_compose([]).run.steps_per_batch)
     print(f"torch {torch.__version__}, 1 thread, track {args.track}, env.compile={args.env_compile}, "
           f"run.steps_per_batch={fpb}")
+    # PendulumEnv right before and right after the Stanley lap: this machine's speed drifts between
+    # minutes, and the ratio is taken against the mean of the two
+    pend_before = pendulum(fpb, args.steps)
     laps = {"stanley (full lap, MCAP on)": run_lap(["controller=stanley", f"track={args.track}", *env_o])}
+    pend_after = pendulum(fpb, args.steps)
+    pend = 0.5 * (pend_before + pend_after)
     if args.glc_steps:
         laps[f"glc ({args.glc_steps} steps, MCAP on)"] = run_lap(
             ["controller=glc", f"track={args.track}", f"run.max_steps={args.glc_steps}", *env_o])
@@ -146,16 +152,16 @@ def main() -> None:
             print(f"{name}: p50 {', '.join(f'{k} {v:.3f}' for k, v in r['p50'].items())}; compile s "
                   f"{', '.join(f'{k} {v:.1f}' for k, v in r['compile_s'].items() if v is not None)} (in the first update)")
     costs = collector_costs(args.env_compile, fpb, args.steps)
-    pend = pendulum(fpb, args.steps)
     print()
     print("| loop (constant policy, B = 1) | steps/s | ms/step |")
     print("|---|---|---|")
     for name, v in costs.items():
         print(f"| TrackEnv, {name} | {v:.0f} | {1e3 / v:.3f} |")
-    print(f"| PendulumEnv + RandomPolicy, collector_fpb{fpb} | {pend:.0f} | {1e3 / pend:.3f} |")
+    for when, v in (("before the Stanley lap", pend_before), ("after it", pend_after)):
+        print(f"| PendulumEnv + RandomPolicy, collector_fpb{fpb}, {when} | {v:.0f} | {1e3 / v:.3f} |")
     lap = laps["stanley (full lap, MCAP on)"]
     stan, steady = lap["steps_per_s"], lap["steady_steps_per_s"]
-    print(f"\nStanley lap / PendulumEnv steps/s: {stan:.0f} / {pend:.0f} = {stan / pend:.2f}; the env's compile "
+    print(f"\nStanley lap / PendulumEnv steps/s (the mean of before and after): {stan:.0f} / {pend:.0f} = {stan / pend:.2f}; the env's compile "
           f"({lap['env_compile_s']:.1f} s, once per process) left out: {steady:.0f} / {pend:.0f} = {steady / pend:.2f} "
           "(goal >= 0.5)")
 

@@ -68,6 +68,10 @@ class TrackEnv(EnvBase):
     #: env's guard state, and torch 2.13's guard pickler writes an untracked instance attribute as
     #: missing, the global torch.float64 object with it, and that file then fails to load
     dtype = torch.float64
+    #: the plant's outputs the observation takes as they are, and those an observation perturbation
+    #: measures (class attributes: a compiled function saved to disk cannot read module globals)
+    plant_keys_seen = ("yaw_rate_rad_s", "steer_rad")
+    plant_keys_measured = ("x_m", "y_m", "heading_rad", "speed_m_s")
 
     def __init__(
         self,
@@ -139,6 +143,8 @@ class TrackEnv(EnvBase):
         if self.observation_compiled:
             from glc_torchrl.compiling import MaybeCompiled
 
+            self._build_lookup_tables()
+
             key, source_of = self._compile_key()
             self._measure = MaybeCompiled(self._measure_math, self._measure_math, "env observation",
                                           cache_key=key, source_of=source_of)
@@ -148,6 +154,18 @@ class TrackEnv(EnvBase):
         self._make_spec()
         self._generator = torch.Generator(device="cpu")
         self._set_seed(seed)
+
+    def _build_lookup_tables(self) -> None:
+        """Builds the tracks' and references' lazily made lookup tables (the Frenet search's padded
+        vertex tables and the like) by one eager observation of the start, before anything is traced:
+        a compiled function guards on them, so it is traced, saved and loaded with them in place
+        whatever ran before it in the process (traced without them, its file failed to load in a
+        process that had them, and the other way round, and the step compiled again)."""
+        B = self.batch_size[0]
+        zeros = torch.zeros(B, dtype=self.dtype, device=self.device)
+        start = zeros + self.start_s_m
+        self._measure_math(zeros, zeros, zeros, zeros, zeros, *self._body(self.default_params), start)
+        self._reference_ahead(start)
 
     def _compile_key(self) -> tuple[str, tuple]:
         """What the compiled step depends on beyond its inputs (``MaybeCompiled``'s ``cache_key`` and
@@ -335,9 +353,14 @@ class TrackEnv(EnvBase):
         and out, ``state`` and ``command`` flattened."""
         B = self.batch_size[0]
         plant_step = lambda s, a, p: self.plant.step_tensors(s, a, p, self.dt_s)  # noqa: E731
-        return self._transition(plant_step, self._measure_math, state.view(B, -1), command.view(B, 3), step_count,
-                                t_prev, kind_p, memory, plant_inputs, obs_inputs, (wheelbase, track_front, track_rear),
-                                progress_prev, prev_s)
+        new_state, o, true, *rest = self._transition(
+            plant_step, self._measure_math, state.view(B, -1), command.view(B, 3), step_count, t_prev, kind_p, memory,
+            plant_inputs, obs_inputs, (wheelbase, track_front, track_rear), progress_prev, prev_s)
+        # only what ``_assemble`` reads: each output of the graph costs microseconds a call
+        keep = self.plant_keys_seen + (self.plant_keys_measured if self._observation_kinds else ())
+        o = {k: o[k] for k in keep}
+        true = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
+        return (new_state, o, true, *rest)
 
     def _keep_finite(self, new_state, state):
         # A non-finite plant state ends the episode; its rows keep the last finite state so the
@@ -555,7 +578,7 @@ class TrackEnv(EnvBase):
         if weights is None:
             weights = self._weights({c.kind: self._kind_params(params, c.kind) for c in self.perturbations}, steps)
         if self._observation_kinds:
-            measured = {k: o[k] for k in ("x_m", "y_m", "heading_rad", "speed_m_s")}
+            measured = {k: o[k] for k in self.plant_keys_measured}
             for c in self._observation_kinds:
                 measured = c.apply(measured, self._kind_params(params, c.kind), weights[c.kind], self._generator)
             seen = self._measure(measured["x_m"], measured["y_m"], measured["heading_rad"], measured["speed_m_s"],

@@ -208,9 +208,11 @@ def make_collector(env, policy, steps_per_batch: int):
     # no trajectory ids: nothing here reads them, and their update is part of the Collector's step.
     # The env's device for policy, env and storage: without one the Collector strips the device off
     # its carrier and the env copies the whole TensorDict onto its device every step.
+    # A policy without parameters (Stanley, the MPC) has no device to check: say so (trust_policy),
+    # or the Collector warns on every run.
     return Collector(env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
                      reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False,
-                     device=env.device)
+                     device=env.device, trust_policy=not any(True for _ in policy.parameters()))
 
 
 class OneFrameDriver:

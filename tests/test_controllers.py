@@ -63,6 +63,28 @@ def test_pid_float_rows_and_tensor_batch_agree(kd):
     assert_close_across_paths(rows.module._integral, batch.module._integral[:3], steps=120, msg="integral")
 
 
+def test_stanley_float_rows_and_tensor_batch_agree():
+    """A few rows take the law on python floats, a larger batch on tensors: the same commands (to
+    the rounding rule), the steer limit and a negative speed included; a row that needs a gradient
+    stays on tensors and gets one."""
+    gen = torch.Generator().manual_seed(0)
+    big = MATH_PATH_MAX_B + 4
+    d = 3 * torch.randn(big, generator=gen, dtype=torch.float64)
+    h = 0.5 * torch.randn(big, generator=gen, dtype=torch.float64)
+    v = 30 * torch.rand(big, generator=gen, dtype=torch.float64) - 2  # a few below zero
+    pol = make_stanley(gain_k=1.5, steer_limit_rad=0.6)
+    out_b = pol(_td(front_lateral_error_m=d, front_heading_error_rad=h, speed_m_s=v))["steer_cmd_rad"]
+    for rows in (slice(0, 1), slice(0, 3)):
+        out_r = pol(_td(front_lateral_error_m=d[rows], front_heading_error_rad=h[rows], speed_m_s=v[rows]))
+        assert out_r["steer_cmd_rad"].dtype == torch.float64 and out_r["steer_cmd_rad"].shape == out_b[rows].shape
+        assert_close_across_paths(out_r["steer_cmd_rad"], out_b[rows], steps=1, msg=f"rows {rows}")
+    assert out_b.abs().max() <= 0.6 and bool((out_b.abs() == 0.6).any())
+    lat = d[:1].clone().requires_grad_(True)
+    out = pol.module(lat, h[:1], v[:1])
+    out.sum().backward()
+    assert lat.grad is not None and lat.grad.shape == (1,)
+
+
 def test_compose_keys():
     pol = compose(make_stanley(), make_pid())
     assert set(pol.out_keys) >= {"steer_cmd_rad", "throttle", "brake"}

@@ -212,21 +212,32 @@ def test_compiled_step_key_names_what_the_trace_bakes_in(stadium_track):
 def test_compiled_step_loads_from_disk_and_reads_the_limits_at_call_time(stadium_track, tmp_path, monkeypatch):
     """A second env of the same key loads the compiled step and observation saved by the first (no
     trace), and the limits that are tensors (max steps, lap end) are read at each call, not baked in:
-    the loaded step truncates at the second env's max_steps, as its eager twin does."""
+    the loaded step truncates at the second env's max_steps, as its eager twin does. The second env
+    is built on a fresh copy of the track, as a new process has it (none of the lookup tables a
+    projection makes), the first on one that a global projection has used: the saved functions'
+    guards read those tables, and they must load whatever ran before."""
+    import dataclasses
+
     from glc_torchrl.compiling import cxx_on_path
     from numerics import assert_close_across_paths
 
     if not cxx_on_path():
         pytest.skip("no C++ compiler for torch.compile")
+    from glc_torchrl.tracks import project
+
     monkeypatch.setenv("GLC_COMPILE_CACHE", str(tmp_path))
-    first = _env(stadium_track, compile_observation=True)
+    used = dataclasses.replace(stadium_track)
+    project(used, used.xy_m[:2])
+    first = _env(used, compile_observation=True)
     _drive(first, 3)
     assert first._fused._ahead_failed is None and first._fused.loaded == 0
     files = sorted(p.name for p in tmp_path.iterdir())
     assert len(files) == 2, files  # the step and the observation
     runs = []
     for compiled in (False, True):
-        env = _env(stadium_track, compile_observation=compiled, max_steps=6, start_s_m=30.0)
+        fresh = dataclasses.replace(stadium_track)
+        assert not any(k.endswith("_cache") for k in vars(fresh))
+        env = _env(fresh, compile_observation=compiled, max_steps=6, start_s_m=30.0)
         runs.append(_drive(env, 8))
         if compiled:
             assert env._fused.loaded == 1 and env._measure.loaded == 1

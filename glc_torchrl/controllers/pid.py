@@ -18,7 +18,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from glc_torchrl.ops import MATH, TORCH, use_math_path
+from glc_torchrl.ops import MATH, TORCH, float_columns, use_math_path
 
 PID_IN_KEYS = ["ref_speed_m_s", "speed_m_s", "step_count"]
 PID_OUT_KEYS = ["throttle", "brake"]
@@ -71,11 +71,11 @@ class PIDSpeedController(nn.Module):
             prev = self._prev_error.tolist() if self.kd != 0.0 else errors  # read only where kd != 0
             rows = [_pid_law(MATH, self, e, i, p, n == 0)
                     for e, i, p, n in zip(errors, self._integral.tolist(), prev, step_count.tolist())]
-            like = dict(dtype=ref_speed_m_s.dtype, device=ref_speed_m_s.device)
-            throttle, brake, integral = (torch.tensor(col, **like) for col in zip(*rows))
-            self._integral = integral
             if self.kd != 0.0:
-                self._prev_error = torch.tensor(errors, **like)
+                rows = [(*r, e) for r, e in zip(rows, errors)]
+                throttle, brake, self._integral, self._prev_error = float_columns(rows, ref_speed_m_s)
+            else:
+                throttle, brake, self._integral = float_columns(rows, ref_speed_m_s)
             return throttle, brake
         error = ref_speed_m_s - speed_m_s
         throttle, brake, integral = _pid_law(TORCH, self, error, self._integral, self._prev_error,

@@ -4,6 +4,9 @@ delta = psi + atan(k * e_ct / (v + eps)) at the front axle, with psi the heading
 the heading of the car and e_ct the cross-track error of the front axle, positive when the car is
 right of the path. In our Frenet convention (d positive left, heading error = car - path) this is
 delta = -heading_error - atan(k * d_front / (v + eps)).
+
+The law is written once (``_stanley_law``) over ``glc_torchrl.ops``: ``[B]`` tensors, or for a few
+rows on the CPU without autograd, python floats (``use_math_path``, as the PID).
 """
 
 from __future__ import annotations
@@ -12,8 +15,17 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from glc_torchrl.ops import MATH, TORCH, float_columns, use_math_path
+
 STANLEY_IN_KEYS = ["front_lateral_error_m", "front_heading_error_rad", "speed_m_s"]
 STANLEY_OUT_KEYS = ["steer_cmd_rad"]
+
+
+def _stanley_law(ops, c: "StanleyController", lateral_m, heading_rad, speed_m_s):
+    """The steering command (rad) from the front axle's lateral and heading error and the speed:
+    floats (``MATH``) or ``[B]`` tensors (``TORCH``)."""
+    delta = -heading_rad - ops.atan2(c.gain_k * lateral_m, ops.clamp_min(speed_m_s, 0.0) + c.softening_m_s)
+    return ops.clamp(delta, -c.steer_limit_rad, c.steer_limit_rad)
 
 
 class StanleyController(nn.Module):
@@ -27,9 +39,11 @@ class StanleyController(nn.Module):
 
     def forward(self, front_lateral_error_m: torch.Tensor, front_heading_error_rad: torch.Tensor,
                 speed_m_s: torch.Tensor) -> torch.Tensor:
-        delta = -front_heading_error_rad - torch.atan2(
-            self.gain_k * front_lateral_error_m, speed_m_s.clamp_min(0.0) + self.softening_m_s)
-        return delta.clamp(-self.steer_limit_rad, self.steer_limit_rad)
+        if speed_m_s.dim() == 1 and use_math_path(front_lateral_error_m, front_heading_error_rad, speed_m_s):
+            rows = [(_stanley_law(MATH, self, d, h, v),) for d, h, v in
+                    zip(front_lateral_error_m.tolist(), front_heading_error_rad.tolist(), speed_m_s.tolist())]
+            return float_columns(rows, speed_m_s)[0]
+        return _stanley_law(TORCH, self, front_lateral_error_m, front_heading_error_rad, speed_m_s)
 
 
 def make_stanley(gain_k: float = 1.0, softening_m_s: float = 0.1, steer_limit_rad: float = 1.0) -> TensorDictModule:
