@@ -185,6 +185,18 @@ def build_reference(track: Track, cfg: SpeedProfileConfig | None = None, *, dt_s
     )
 
 
+def steer_rate_demand(track: Track, reference: ReferenceTrajectory, wheelbase_m: float) -> torch.Tensor:
+    """The steering rate (rad/s) a car that follows the centre line exactly at the reference speed
+    needs at each sample, kinematically: delta = atan(l kappa), so
+    d delta / dt = l v |d kappa / ds| / (1 + (l kappa)^2), with d kappa / ds by central differences
+    over the lap. [N]. Its maximum measures how sharply a circuit's corners begin and end at speed:
+    the paper's MPC peaks close to it (docs/design_record.md)."""
+    k = track.curvature_1_m
+    dk_ds = (torch.roll(k, -1) - torch.roll(k, 1)) / (2.0 * track.ds_m)
+    lk = wheelbase_m * k
+    return wheelbase_m * reference.speed_at_s.to(k.dtype) * dk_ds.abs() / (1.0 + lk * lk)
+
+
 def segment_is_turn(curvature_1_m: torch.Tensor, threshold_1_m: float = STRAIGHT_CURVATURE_1_M) -> torch.Tensor:
     """The paper's segment label: True where |kappa| >= 0.03 1/m (turn), False on straights."""
     return curvature_1_m.abs() >= threshold_1_m

@@ -400,3 +400,108 @@ def test_f1_procedural_circuits_hold_f1_sequences_and_are_valid(seed):
     again = load_track(f"procedural_f1_{seed}", ds_m=2.0)
     assert again.name == f"procedural_f1_{seed}"
     np.testing.assert_allclose(again.xy_m.numpy(), tr.xy_m.numpy(), rtol=0, atol=1e-9)
+
+
+def test_f1_version_1_circuits_are_unchanged():
+    """Version 2 of the generator leaves version 1's circuits as they were: the tuning runs recorded
+    on ``procedural_f1_<seed>`` stay reproducible (lengths of three seeds, as generated before it)."""
+    from glc_torchrl.tracks import generate_f1_track
+
+    for seed, length in ((0, 3602.11793686473), (3, 3670.836609625799), (7, 4653.101806024726)):
+        assert generate_f1_track(seed, ds_m=2.0).length_m == pytest.approx(length, rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", [1, 5, 14])
+def test_f1_version_2_circuits_have_transitions_tight_corners_and_are_valid(seed):
+    """procedural_f1v2_<seed>: version 1's motifs and checks, each arc with a transition of 0-40 m
+    in its meta, hairpins and chicanes as tight as 10 / 11 m allowed (smoothed radius >= 9 m); the
+    same seed the same circuit by name; an unknown version is refused with its name."""
+    from glc_torchrl.tracks import generate_f1_track
+    from glc_torchrl.tracks.procedural import min_clearance_m
+    from glc_torchrl.tracks.procedural_f1 import MOTIFS_V2, TRANSITION_RANGE_M
+
+    tr = generate_f1_track(seed, ds_m=2.0, version=2)
+    assert tr.name == f"procedural_f1v2_{seed}" and tr.meta["version"] == 2
+    assert {"hairpin", "chicane", "esses", "sweeper"} <= {m["kind"] for m in tr.meta["motifs"]}
+    arcs = [(m["kind"], a) for m in tr.meta["motifs"] for a in m["arcs"]]
+    assert abs(abs(sum(a["turn_rad"] for _, a in arcs)) - 2 * np.pi) < 1e-6
+    for kind, a in arcs:
+        assert TRANSITION_RANGE_M[0] <= a["transition_m"] <= TRANSITION_RANGE_M[1]
+        r_lo, r_hi = MOTIFS_V2[kind][1]
+        assert r_lo <= a["radius_m"] <= r_hi
+    assert 1.0 / float(tr.curvature_1_m.abs().max()) >= 9.0
+    assert min_clearance_m(tr.xy_m.numpy(), tr.ds_m) >= 30.0
+    assert 3000.0 <= tr.length_m <= 6500.0
+    again = load_track(f"procedural_f1v2_{seed}", ds_m=2.0)
+    np.testing.assert_allclose(again.xy_m.numpy(), tr.xy_m.numpy(), rtol=0, atol=1e-9)
+    with pytest.raises(TrackError, match="unknown version 3"):
+        load_track("procedural_f1v3_1")
+
+
+def test_f1_transition_pieces_turn_the_arc_and_ramp_its_curvature():
+    """An arc with transitions is traced as pieces of constant curvature that turn as much as the
+    arc, rising to 1 / r and back; a transition too long for the turn is shortened."""
+    from glc_torchrl.tracks.procedural_f1 import _pieces
+
+    for turn, r, e in ((1.2, 30.0, 25.0), (-0.5, 15.0, 40.0), (0.1, 20.0, 40.0), (2.0, 12.0, 0.0)):
+        pieces = _pieces(turn, r, e)
+        assert sum(t for t, _ in pieces) == pytest.approx(turn, rel=1e-12)
+        assert all(np.sign(t) == np.sign(turn) for t, _ in pieces)
+        curv = [1.0 / pr for _, pr in pieces]
+        mid = len(curv) // 2
+        assert curv[mid] == pytest.approx(1.0 / r) and max(curv) == pytest.approx(1.0 / r)
+        assert curv[:mid + 1] == sorted(curv[:mid + 1]) and curv[mid:] == sorted(curv[mid:], reverse=True)
+        # each transition is e' long (e' = e, cut to 0.9 |turn| r): the arc is r |turn| + e' long
+        assert sum(abs(t) * pr for t, pr in pieces) == pytest.approx(abs(turn) * r + min(e, 0.9 * abs(turn) * r))
+    assert len(_pieces(2.0, 12.0, 0.0)) == 1
+    short = _pieces(0.1, 20.0, 40.0)  # 40 m of transition would turn 2 rad: cut to 0.9 of the turn
+    assert abs(short[len(short) // 2][0]) == pytest.approx(0.1 * 0.1, rel=1e-9)
+
+
+def test_steer_rate_demand_is_the_kinematic_rate_of_a_curvature_ramp():
+    """``steer_rate_demand``: zero where the curvature is constant; on a ramp of slope c (1/m per m)
+    at speed v, l v c / (1 + (l kappa)^2), the derivative of atan(l kappa) along the lap."""
+    from glc_torchrl.reference import ReferenceTrajectory, steer_rate_demand
+    from glc_torchrl.tracks import Track
+
+    n, ds, l, v, c = 400, 1.0, 3.0, 12.0, 1e-3
+    s = torch.arange(n, dtype=torch.float64) * ds
+    kappa = torch.where((s >= 100) & (s < 150), (s - 100) * c, torch.where(s >= 150, torch.full_like(s, 50 * c),
+                                                                             torch.zeros_like(s)))
+    kappa = torch.where(s >= 300, torch.zeros_like(s), kappa)
+    zeros = torch.zeros(n, dtype=torch.float64)
+    track = Track("ramp", s, torch.stack([s, zeros], -1), zeros, kappa, zeros + 5, zeros + 5, n * ds, ds, "test")
+    ref = ReferenceTrajectory(waypoints=torch.zeros(2, 6, dtype=torch.float64), dt_s=0.1, lap_length_m=n * ds,
+                              lap_waypoints=1, speed_at_s=torch.full((n,), v, dtype=torch.float64), track_ds_m=ds)
+    demand = steer_rate_demand(track, ref, l)
+    inside = (s > 101) & (s < 149)
+    expected = l * v * c / (1 + (l * kappa) ** 2)
+    torch.testing.assert_close(demand[inside], expected[inside], rtol=1e-9, atol=0)
+    flat = ((s > 151) & (s < 299)) | ((s > 1) & (s < 99)) | (s > 301) & (s < n - 2)
+    assert float(demand[flat].abs().max()) < 1e-12
+
+
+def test_launch_tracks_prints_the_demand_of_named_and_generated_circuits(capsys):
+    """launch/tracks.py: one row per track, named ones and a family's seeds, sorted by the demand;
+    the demand is steer_rate_demand's maximum; no track named is refused."""
+    import importlib.util
+    from pathlib import Path
+
+    from glc_torchrl.reference import build_reference, steer_rate_demand
+    from glc_torchrl.vehicles import get_vehicle
+
+    path = Path(__file__).resolve().parents[1] / "launch" / "tracks.py"
+    spec = importlib.util.spec_from_file_location("launch_tracks", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["procedural_f1_3", "--family", "procedural_f1v2", "--seeds", "1,2", "--sort"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| procedural")]
+    assert sorted(ln.split("|")[1].strip() for ln in lines) == ["procedural_f1_3", "procedural_f1v2_1", "procedural_f1v2_2"]
+    demands = [float(ln.split("|")[4]) for ln in lines]
+    assert demands == sorted(demands)
+    t = load_track("procedural_f1v2_2")
+    expected = float(steer_rate_demand(t, build_reference(t), get_vehicle("tesla_model3").wheelbase_m).max())
+    row = next(ln for ln in lines if "procedural_f1v2_2" in ln)
+    assert float(row.split("|")[4]) == pytest.approx(expected, abs=6e-4)
+    with pytest.raises(SystemExit):
+        mod.main([])

@@ -184,8 +184,8 @@ def generate_procedural_track(
     raise TrackError(f"procedural track: no valid circuit for seed {seed} in {max_attempts} attempts")
 
 
-def drivable(track: Track) -> bool:
-    """A generated circuit is kept when its smoothed radius is at least PROC_R_MIN_M and it keeps
+def drivable(track: Track, min_radius_m: float = PROC_R_MIN_M) -> bool:
+    """A generated circuit is kept when its smoothed radius is at least ``min_radius_m`` and it keeps
     CLEARANCE_M from itself (no self-intersection, unambiguous Frenet projection)."""
-    return (1.0 / float(track.curvature_1_m.abs().max()) >= PROC_R_MIN_M
+    return (1.0 / float(track.curvature_1_m.abs().max()) >= min_radius_m
             and min_clearance_m(track.xy_m.numpy(), track.ds_m) >= CLEARANCE_M)

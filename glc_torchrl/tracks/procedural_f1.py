@@ -29,6 +29,21 @@ rejected and redrawn when:
 
 ``Track.meta`` lists the motifs with their arcs. The lap starts in the middle of the longest
 straight.
+
+**Version 2** (``procedural_f1v2_<seed>``, ``generate_f1_track(seed, version=2)``): the same
+motifs, with the spread of corner severity of real circuits. Version 1's corners are one band:
+every arc meets its straights with a curvature step that only the 3 m smoothing softens, and no
+hairpin is tighter than 16 m, so the steering rate an exact follower needs
+(``glc_torchrl.reference.steer_rate_demand``) lies within 0.15-0.21 rad/s on its first 40 seeds,
+where F1 circuits range from gentle, long entries to hairpins of about 10 m met at speed. Version 2:
+- hairpins of radius 10-25 m, chicanes of radius 11-45 m with 0-30 m between their two arcs, and
+  corners of radius 20-100 m;
+- each arc enters and leaves through a transition curve (curvature linear in arc length, from 0 to
+  the arc's), 0-40 m long, drawn per arc; the transitions take part of the arc's turn, so the
+  motif turns as much as in version 1;
+- the smoothed radius may fall to 9 m.
+Everything else (motifs, closure, clearance, length) is version 1's; version 1's circuits are
+unchanged.
 """
 
 from __future__ import annotations
@@ -51,6 +66,17 @@ MOTIFS = {
     "sweeper": ((30.0, 100.0), (150.0, 300.0)),
     "corner": ((45.0, 120.0), (30.0, 100.0)),
 }
+#: version 2's ranges where they differ from ``MOTIFS`` (module doc)
+MOTIFS_V2 = {**MOTIFS, "hairpin": ((150.0, 180.0), (10.0, 25.0)), "chicane": ((25.0, 50.0), (11.0, 45.0)),
+             "corner": ((45.0, 120.0), (20.0, 100.0))}
+#: version 2: the length range (m) of each arc's entry and exit transition
+TRANSITION_RANGE_M = (0.0, 40.0)
+#: the straight between a chicane's two arcs (m), by version
+CHICANE_LINK_M = {1: (10.0, 30.0), 2: (0.0, 30.0)}
+#: the smallest smoothed radius (m) a circuit may have, by version
+MIN_RADIUS_M = {1: 15.0, 2: 9.0}
+#: the pieces of constant curvature a transition is traced as
+_TRANSITION_PIECES = 12
 REQUIRED = ("hairpin", "chicane", "esses", "sweeper")
 #: motifs whose turn is scaled to close the heading (within their range)
 _ADJUSTABLE = ("hairpin", "sweeper", "corner")
@@ -62,19 +88,22 @@ CLOSURE_TOL_M = 0.05
 _STEP_M = 0.5
 
 
-def _draw_motifs(rng: np.random.Generator, direction: int) -> list[dict]:
-    """8-12 motifs (each its arcs as (signed turn rad, radius m, link m after it)) in random order."""
+def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> list[dict]:
+    """8-12 motifs (each its arcs as (signed turn rad, radius m, link m after it)) in random order;
+    version 2 also draws each arc's transition length (``transitions_m``)."""
+    table = MOTIFS_V2 if version == 2 else MOTIFS
     n = int(rng.integers(8, 13))
     kinds = list(REQUIRED) + list(rng.choice(["corner", "corner", "corner", "sweeper", "chicane", "esses"],
                                              size=n - len(REQUIRED)))
     rng.shuffle(kinds)
     motifs = []
     for kind in kinds:
-        (t_lo, t_hi), (r_lo, r_hi) = MOTIFS[kind]
+        (t_lo, t_hi), (r_lo, r_hi) = table[kind]
         # most corners turn with the lap; some against it (S-bends)
         sign = direction if (kind == "hairpin" or rng.random() < 0.75) else -direction
         if kind == "chicane":
-            turn, r, gap = math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), rng.uniform(10.0, 30.0)
+            turn, r = math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi)
+            gap = rng.uniform(*CHICANE_LINK_M[version])
             arcs = [(sign * turn, r, gap), (-sign * turn, r, 0.0)]
         elif kind == "esses":
             k = int(rng.integers(3, 5))
@@ -82,11 +111,14 @@ def _draw_motifs(rng: np.random.Generator, direction: int) -> list[dict]:
                      rng.uniform(0.0, 25.0) if i < k - 1 else 0.0) for i in range(k)]
         else:
             arcs = [(sign * math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), 0.0)]
-        motifs.append({"kind": str(kind), "arcs": arcs})
+        motif = {"kind": str(kind), "arcs": arcs}
+        if version == 2:
+            motif["transitions_m"] = [float(rng.uniform(*TRANSITION_RANGE_M)) for _ in arcs]
+        motifs.append(motif)
     return motifs
 
 
-def _close_heading(motifs: list[dict], direction: int, rng: np.random.Generator) -> bool:
+def _close_heading(motifs: list[dict], direction: int, rng: np.random.Generator, table: dict = MOTIFS) -> bool:
     """Make all turns sum to 2 pi * direction by changing the adjustable arcs (hairpins, sweepers,
     corners): flip the sign of a random one while the target is out of their reach, then move their
     turns as little as possible within their ranges (bounded least squares). False if impossible."""
@@ -95,8 +127,8 @@ def _close_heading(motifs: list[dict], direction: int, rng: np.random.Generator)
     adj = [(m, i) for m in motifs if m["kind"] in _ADJUSTABLE for i in range(len(m["arcs"]))]
     fixed = sum(t for m in motifs if m["kind"] not in _ADJUSTABLE for t, _, _ in m["arcs"])
     need = 2.0 * math.pi * direction - fixed
-    lo = np.array([math.radians(MOTIFS[m["kind"]][0][0]) for m, _ in adj])
-    hi = np.array([math.radians(MOTIFS[m["kind"]][0][1]) for m, _ in adj])
+    lo = np.array([math.radians(table[m["kind"]][0][0]) for m, _ in adj])
+    hi = np.array([math.radians(table[m["kind"]][0][1]) for m, _ in adj])
     sign = np.array([1.0 if m["arcs"][i][0] > 0 else -1.0 for m, i in adj])
     for _ in range(2 * len(adj)):
         reach = (np.where(sign > 0, lo, -hi).sum(), np.where(sign > 0, hi, -lo).sum())
@@ -131,15 +163,33 @@ def _arc(p: np.ndarray, h: float, turn: float, r: float) -> tuple[list[np.ndarra
     return list(pts[:-1]), pts[-1], h + turn
 
 
+def _pieces(turn: float, r: float, transition_m: float) -> list[tuple[float, float]]:
+    """An arc of ``turn`` rad and radius ``r`` with entry and exit transitions of ``transition_m``
+    (curvature linear in arc length, 0 to 1 / r), as pieces (turn, radius) of constant curvature.
+    The transitions turn r^-1 transition_m / 2 each; they are shortened to leave the circular part
+    a tenth of the turn at least. The pieces turn ``turn`` in all."""
+    e = min(transition_m, 0.9 * abs(turn) * r)  # both transitions together turn e / r
+    if e <= 0.0:
+        return [(turn, r)]
+    sign = 1.0 if turn > 0 else -1.0
+    n = _TRANSITION_PIECES
+    ramp = [(i + 0.5) / n for i in range(n)]  # the pieces' curvature as a fraction of 1 / r
+    entry = [(sign * f * e / (n * r), r / f) for f in ramp]
+    middle = (turn - sign * e / r, r)
+    return entry + [middle] + entry[::-1]
+
+
 def _trace(motifs: list[dict], straights: np.ndarray) -> tuple[np.ndarray, list[float]]:
     """The lap's points: motif i, then straight i; returns the points and where the straights start."""
     p, h = np.zeros(2), 0.0
     pts: list[np.ndarray] = []
     starts = []
     for m, L in zip(motifs, straights):
-        for turn, r, gap in m["arcs"]:
-            seg, p, h = _arc(p, h, turn, r)
-            pts += seg
+        transitions = m.get("transitions_m", [0.0] * len(m["arcs"]))
+        for (turn, r, gap), e in zip(m["arcs"], transitions):
+            for piece_turn, piece_r in _pieces(turn, r, e):
+                seg, p, h = _arc(p, h, piece_turn, piece_r)
+                pts += seg
             if gap > 0:
                 u = np.array([math.cos(h), math.sin(h)])
                 n = max(1, int(math.ceil(gap / _STEP_M)))
@@ -174,15 +224,22 @@ def _straights_that_close(motifs: list[dict], target: np.ndarray) -> np.ndarray 
 
 
 def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
-                      max_attempts: int = MAX_ATTEMPTS) -> Track:
-    """A closed circuit of F1 corner sequences (module doc), identical for identical arguments."""
+                      max_attempts: int = MAX_ATTEMPTS, version: int = 1) -> Track:
+    """A closed circuit of F1 corner sequences (module doc), identical for identical arguments;
+    ``version`` 1 (``procedural_f1_<seed>``) or 2 (``procedural_f1v2_<seed>``: the spread of corner
+    severity of real circuits)."""
+    if version not in MIN_RADIUS_M:
+        raise TrackError(f"procedural_f1 track: unknown version {version!r}; versions: "
+                         f"{', '.join(map(str, MIN_RADIUS_M))}")
+    table = MOTIFS_V2 if version == 2 else MOTIFS
+    name = f"procedural_f1_{seed}" if version == 1 else f"procedural_f1v{version}_{seed}"
     rng = np.random.default_rng(np.random.PCG64(int(seed)))
     for attempt in range(max_attempts):
         direction = 1 if rng.random() < 0.5 else -1
-        motifs = _draw_motifs(rng, direction)
+        motifs = _draw_motifs(rng, direction, version)
         target = rng.uniform(80.0, 500.0, len(motifs))
         target[int(rng.integers(len(motifs)))] = rng.uniform(600.0, 900.0)  # a start / finish straight
-        if not _close_heading(motifs, direction, rng):
+        if not _close_heading(motifs, direction, rng, table):
             continue
         L = _straights_that_close(motifs, target)
         if L is None:
@@ -196,14 +253,17 @@ def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
             continue
         try:  # a lap that crosses itself has no consistent heading: the smoothing refuses it
             track = smooth_closed_polyline(
-                path, name=f"procedural_f1_{seed}", source="procedural_f1", ds_m=ds_m, default_width_m=width_m,
+                path, name=name, source="procedural_f1", ds_m=ds_m, default_width_m=width_m,
                 sigma_m=SMOOTH_SIGMA_M,
-                meta={"seed": int(seed), "attempt": attempt, "clockwise": direction < 0,
-                      "motifs": [{"kind": m["kind"], "arcs": [{"turn_rad": t, "radius_m": r, "link_m": g}
-                                                              for t, r, g in m["arcs"]]} for m in motifs],
+                meta={"seed": int(seed), "version": int(version), "attempt": attempt, "clockwise": direction < 0,
+                      "motifs": [{"kind": m["kind"],
+                                  "arcs": [{"turn_rad": t, "radius_m": r, "link_m": g, "transition_m": e}
+                                           for (t, r, g), e in zip(m["arcs"], m.get("transitions_m",
+                                                                                      [0.0] * len(m["arcs"])))]}
+                                 for m in motifs],
                       "straight_lengths_m": L.tolist()})
         except (TrackError, ValueError):
             continue
-        if drivable(track):
+        if drivable(track, min_radius_m=MIN_RADIUS_M[version]):
             return track
-    raise TrackError(f"procedural_f1 track: no valid circuit for seed {seed} in {max_attempts} attempts")
+    raise TrackError(f"{name}: no valid circuit for seed {seed} in {max_attempts} attempts")
