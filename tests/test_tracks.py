@@ -411,17 +411,21 @@ def test_f1_version_1_circuits_are_unchanged():
         assert generate_f1_track(seed, ds_m=2.0).length_m == pytest.approx(length, rel=1e-9)
 
 
-@pytest.mark.parametrize("seed", [1, 5, 14])
-def test_f1_version_2_circuits_have_transitions_tight_corners_and_are_valid(seed):
-    """procedural_f1v2_<seed>: version 1's motifs and checks, each arc with a transition of 0-40 m
+@pytest.mark.parametrize("version,seed", [(2, 1), (2, 5), (2, 14), (3, 1), (3, 10)])
+def test_f1_version_2_circuits_have_transitions_tight_corners_and_are_valid(version, seed):
+    """procedural_f1v2_<seed> / v3: version 1's motifs and checks, each arc with a transition of 0-40 m
     in its meta, hairpins and chicanes as tight as 10 / 11 m allowed (smoothed radius >= 9 m); the
-    same seed the same circuit by name; an unknown version is refused with its name."""
+    same seed the same circuit by name; version 3 turns at least 4 rad per km (16-22 motifs); an
+    unknown version is refused with its name."""
     from glc_torchrl.tracks import generate_f1_track
     from glc_torchrl.tracks.procedural import min_clearance_m
     from glc_torchrl.tracks.procedural_f1 import MOTIFS_V2, TRANSITION_RANGE_M
 
-    tr = generate_f1_track(seed, ds_m=2.0, version=2)
-    assert tr.name == f"procedural_f1v2_{seed}" and tr.meta["version"] == 2
+    tr = generate_f1_track(seed, ds_m=2.0, version=version)
+    assert tr.name == f"procedural_f1v{version}_{seed}" and tr.meta["version"] == version
+    if version == 3:
+        assert 16 <= len(tr.meta["motifs"]) <= 22
+        assert float(tr.curvature_1_m.abs().sum()) * tr.ds_m / (tr.length_m / 1000.0) >= 4.0
     assert {"hairpin", "chicane", "esses", "sweeper"} <= {m["kind"] for m in tr.meta["motifs"]}
     arcs = [(m["kind"], a) for m in tr.meta["motifs"] for a in m["arcs"]]
     assert abs(abs(sum(a["turn_rad"] for _, a in arcs)) - 2 * np.pi) < 1e-6
@@ -432,10 +436,10 @@ def test_f1_version_2_circuits_have_transitions_tight_corners_and_are_valid(seed
     assert 1.0 / float(tr.curvature_1_m.abs().max()) >= 9.0
     assert min_clearance_m(tr.xy_m.numpy(), tr.ds_m) >= 30.0
     assert 3000.0 <= tr.length_m <= 6500.0
-    again = load_track(f"procedural_f1v2_{seed}", ds_m=2.0)
+    again = load_track(f"procedural_f1v{version}_{seed}", ds_m=2.0)
     np.testing.assert_allclose(again.xy_m.numpy(), tr.xy_m.numpy(), rtol=0, atol=1e-9)
-    with pytest.raises(TrackError, match="unknown version 3"):
-        load_track("procedural_f1v3_1")
+    with pytest.raises(TrackError, match="unknown version 4"):
+        load_track("procedural_f1v4_1")
 
 
 def test_f1_transition_pieces_turn_the_arc_and_ramp_its_curvature():

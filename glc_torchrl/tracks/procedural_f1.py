@@ -44,6 +44,13 @@ where F1 circuits range from gentle, long entries to hairpins of about 10 m met 
 - the smoothed radius may fall to 9 m.
 Everything else (motifs, closure, clearance, length) is version 1's; version 1's circuits are
 unchanged.
+
+**Version 3** (``procedural_f1v3_<seed>``): version 2's corners at the density of real circuits.
+Versions 1 and 2 turn 3.4-4.3 rad per km in all (the absolute heading change, S-bends counted
+both ways), F1 circuits 4.5-6.3: they have more corners and shorter straights between them, so a
+corner often begins before the car has settled from the last. Version 3 draws 16-22 motifs, turns
+a corner against the lap with probability 0.4 (0.25), and draws the straights' target lengths
+from 20-180 m (80-500), bounded to 15-900 m (40-900).
 """
 
 from __future__ import annotations
@@ -72,15 +79,20 @@ MOTIFS_V2 = {**MOTIFS, "hairpin": ((150.0, 180.0), (10.0, 25.0)), "chicane": ((2
 #: version 2: the length range (m) of each arc's entry and exit transition
 TRANSITION_RANGE_M = (0.0, 40.0)
 #: the straight between a chicane's two arcs (m), by version
-CHICANE_LINK_M = {1: (10.0, 30.0), 2: (0.0, 30.0)}
+CHICANE_LINK_M = {1: (10.0, 30.0), 2: (0.0, 30.0), 3: (0.0, 30.0)}
 #: the smallest smoothed radius (m) a circuit may have, by version
-MIN_RADIUS_M = {1: 15.0, 2: 9.0}
+MIN_RADIUS_M = {1: 15.0, 2: 9.0, 3: 9.0}
 #: the pieces of constant curvature a transition is traced as
 _TRANSITION_PIECES = 12
 REQUIRED = ("hairpin", "chicane", "esses", "sweeper")
 #: motifs whose turn is scaled to close the heading (within their range)
 _ADJUSTABLE = ("hairpin", "sweeper", "corner")
 STRAIGHT_RANGE_M = (40.0, 900.0)
+#: the lap's layout by version: motifs per lap (low, high exclusive), the chance that a corner turns
+#: with the lap, the range the straights' target lengths are drawn from, and their bounds (m)
+LAYOUT = {1: {"motifs": (8, 13), "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M},
+          2: {"motifs": (8, 13), "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M},
+          3: {"motifs": (16, 23), "with_lap": 0.6, "straight_target_m": (20.0, 180.0), "straight_m": (15.0, 900.0)}}
 LENGTH_RANGE_M = (3000.0, 6500.0)
 MAX_ATTEMPTS = 400
 #: the gap left between the lap's end and start (the smoothing closes it)
@@ -90,9 +102,10 @@ _STEP_M = 0.5
 
 def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> list[dict]:
     """8-12 motifs (each its arcs as (signed turn rad, radius m, link m after it)) in random order;
-    version 2 also draws each arc's transition length (``transitions_m``)."""
-    table = MOTIFS_V2 if version == 2 else MOTIFS
-    n = int(rng.integers(8, 13))
+    versions 2 and 3 also draw each arc's transition length (``transitions_m``)."""
+    table = MOTIFS if version == 1 else MOTIFS_V2
+    layout = LAYOUT[version]
+    n = int(rng.integers(*layout["motifs"]))
     kinds = list(REQUIRED) + list(rng.choice(["corner", "corner", "corner", "sweeper", "chicane", "esses"],
                                              size=n - len(REQUIRED)))
     rng.shuffle(kinds)
@@ -100,7 +113,7 @@ def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> 
     for kind in kinds:
         (t_lo, t_hi), (r_lo, r_hi) = table[kind]
         # most corners turn with the lap; some against it (S-bends)
-        sign = direction if (kind == "hairpin" or rng.random() < 0.75) else -direction
+        sign = direction if (kind == "hairpin" or rng.random() < layout["with_lap"]) else -direction
         if kind == "chicane":
             turn, r = math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi)
             gap = rng.uniform(*CHICANE_LINK_M[version])
@@ -112,7 +125,7 @@ def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> 
         else:
             arcs = [(sign * math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), 0.0)]
         motif = {"kind": str(kind), "arcs": arcs}
-        if version == 2:
+        if version >= 2:
             motif["transitions_m"] = [float(rng.uniform(*TRANSITION_RANGE_M)) for _ in arcs]
         motifs.append(motif)
     return motifs
@@ -203,7 +216,8 @@ def _trace(motifs: list[dict], straights: np.ndarray) -> tuple[np.ndarray, list[
     return np.array(pts), starts, p
 
 
-def _straights_that_close(motifs: list[dict], target: np.ndarray) -> np.ndarray | None:
+def _straights_that_close(motifs: list[dict], target: np.ndarray,
+                          bounds: tuple[float, float] = STRAIGHT_RANGE_M) -> np.ndarray | None:
     """Straight lengths (bounded, near ``target``) after which the lap ends where it began."""
     from scipy.optimize import lsq_linear
 
@@ -217,7 +231,7 @@ def _straights_that_close(motifs: list[dict], target: np.ndarray) -> np.ndarray 
     W = 1e4  # closure is the constraint, the target lengths only a preference
     M = np.vstack([W * A, np.eye(len(motifs))])
     b = np.concatenate([-W * c, target])
-    L = lsq_linear(M, b, bounds=STRAIGHT_RANGE_M).x
+    L = lsq_linear(M, b, bounds=bounds).x
     if np.linalg.norm(A @ L + c) > CLOSURE_TOL_M:
         return None
     return L
@@ -226,22 +240,23 @@ def _straights_that_close(motifs: list[dict], target: np.ndarray) -> np.ndarray 
 def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
                       max_attempts: int = MAX_ATTEMPTS, version: int = 1) -> Track:
     """A closed circuit of F1 corner sequences (module doc), identical for identical arguments;
-    ``version`` 1 (``procedural_f1_<seed>``) or 2 (``procedural_f1v2_<seed>``: the spread of corner
-    severity of real circuits)."""
+    ``version`` 1 (``procedural_f1_<seed>``), 2 (``procedural_f1v2_<seed>``: the spread of corner
+    severity of real circuits) or 3 (``procedural_f1v3_<seed>``: that, and their density of corners)."""
     if version not in MIN_RADIUS_M:
         raise TrackError(f"procedural_f1 track: unknown version {version!r}; versions: "
                          f"{', '.join(map(str, MIN_RADIUS_M))}")
-    table = MOTIFS_V2 if version == 2 else MOTIFS
+    table = MOTIFS if version == 1 else MOTIFS_V2
     name = f"procedural_f1_{seed}" if version == 1 else f"procedural_f1v{version}_{seed}"
     rng = np.random.default_rng(np.random.PCG64(int(seed)))
     for attempt in range(max_attempts):
         direction = 1 if rng.random() < 0.5 else -1
         motifs = _draw_motifs(rng, direction, version)
-        target = rng.uniform(80.0, 500.0, len(motifs))
+        layout = LAYOUT[version]
+        target = rng.uniform(*layout["straight_target_m"], len(motifs))
         target[int(rng.integers(len(motifs)))] = rng.uniform(600.0, 900.0)  # a start / finish straight
         if not _close_heading(motifs, direction, rng, table):
             continue
-        L = _straights_that_close(motifs, target)
+        L = _straights_that_close(motifs, target, layout["straight_m"])
         if L is None:
             continue
         path, starts, _ = _trace(motifs, L)
