@@ -73,10 +73,10 @@ MOTIFS = {
     "sweeper": ((30.0, 100.0), (150.0, 300.0)),
     "corner": ((45.0, 120.0), (30.0, 100.0)),
 }
-#: version 2's ranges where they differ from ``MOTIFS`` (module doc)
+#: the ranges of versions 2 and 3 where they differ from ``MOTIFS`` (module doc)
 MOTIFS_V2 = {**MOTIFS, "hairpin": ((150.0, 180.0), (10.0, 25.0)), "chicane": ((25.0, 50.0), (11.0, 45.0)),
              "corner": ((45.0, 120.0), (20.0, 100.0))}
-#: version 2: the length range (m) of each arc's entry and exit transition
+#: versions 2 and 3: the length range (m) of each arc's entry and exit transition
 TRANSITION_RANGE_M = (0.0, 40.0)
 #: the straight between a chicane's two arcs (m), by version
 CHICANE_LINK_M = {1: (10.0, 30.0), 2: (0.0, 30.0), 3: (0.0, 30.0)}
@@ -101,8 +101,8 @@ _STEP_M = 0.5
 
 
 def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> list[dict]:
-    """8-12 motifs (each its arcs as (signed turn rad, radius m, link m after it)) in random order;
-    versions 2 and 3 also draw each arc's transition length (``transitions_m``)."""
+    """The version's number of motifs (``LAYOUT``; each its arcs as (signed turn rad, radius m, link m
+    after it)) in random order; versions 2 and 3 also draw each arc's transition length (``transitions_m``)."""
     table = MOTIFS if version == 1 else MOTIFS_V2
     layout = LAYOUT[version]
     n = int(rng.integers(*layout["motifs"]))
