@@ -60,11 +60,12 @@ def run_lap(overrides: list[str]) -> dict:
 def _steps_per_s(env, policy, frames_per_batch: int, steps: int) -> float:
     from torchrl.collectors import Collector
 
+    from launch.run import collector_options
+
     batches = max(2, steps // frames_per_batch)
     # the options of launch/run.py's make_collector, for TrackEnv and PendulumEnv alike
     col = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames_per_batch * batches,
-                    reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False,
-                    device=env.device, trust_policy=not any(True for _ in getattr(policy, "parameters", tuple)()))
+                    **collector_options(env, policy))
     it = iter(col)
     next(it)  # the first batch pays the set-up
     t0 = time.perf_counter()

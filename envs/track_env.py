@@ -343,6 +343,10 @@ class TrackEnv(EnvBase):
         new_state, finite = self._keep_finite(plant_step(state, action, plant_params), state)
         o, true, progress, ahead = self._true_observation(new_state, obs_params, body, progress_prev, prev_s, measure)
         end = self._termination(progress, true, finite, steps)
+        # only what ``_assemble`` reads (the half widths are the termination's): each output of the
+        # compiled step costs microseconds a call
+        o = {k: o[k] for k in self.plant_keys_seen + (self.plant_keys_measured if self._observation_kinds else ())}
+        true = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
         return (new_state, o, true, progress, ahead, end, steer_cmd, steps, t_prev + self.dt_s, new_memory,
                 self._weights(kind_p, steps))
 
@@ -353,14 +357,9 @@ class TrackEnv(EnvBase):
         and out, ``state`` and ``command`` flattened."""
         B = self.batch_size[0]
         plant_step = lambda s, a, p: self.plant.step_tensors(s, a, p, self.dt_s)  # noqa: E731
-        new_state, o, true, *rest = self._transition(
-            plant_step, self._measure_math, state.view(B, -1), command.view(B, 3), step_count, t_prev, kind_p, memory,
-            plant_inputs, obs_inputs, (wheelbase, track_front, track_rear), progress_prev, prev_s)
-        # only what ``_assemble`` reads: each output of the graph costs microseconds a call
-        keep = self.plant_keys_seen + (self.plant_keys_measured if self._observation_kinds else ())
-        o = {k: o[k] for k in keep}
-        true = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
-        return (new_state, o, true, *rest)
+        return self._transition(plant_step, self._measure_math, state.view(B, -1), command.view(B, 3), step_count,
+                                t_prev, kind_p, memory, plant_inputs, obs_inputs, (wheelbase, track_front, track_rear),
+                                progress_prev, prev_s)
 
     def _keep_finite(self, new_state, state):
         # A non-finite plant state ends the episode; its rows keep the last finite state so the

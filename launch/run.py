@@ -198,6 +198,19 @@ def _mark_end(results: dict, trace: dict, interrupt, error) -> None:
         results["error"] = f"{type(error).__name__}: {error}"
 
 
+def collector_options(env, policy) -> dict:
+    """The Collector's options besides its sizes, for ``make_collector`` and benchmarks/bench_lap.py.
+
+    No trajectory ids: nothing here reads them, and their update is part of the Collector's step.
+    The env's device for policy, env and storage: without one the Collector strips the device off
+    its carrier and the env copies the whole TensorDict onto its device every step. A policy without
+    parameters (Stanley, the MPC, a plain callable) has no device to check: say so (trust_policy), or
+    the Collector warns on every run."""
+    params = getattr(policy, "parameters", None)
+    return {"reset_at_each_iter": False, "auto_register_policy_transforms": False, "track_traj_ids": False,
+            "device": env.device, "trust_policy": params is None or not any(True for _ in params())}
+
+
 def make_collector(env, policy, steps_per_batch: int):
     """TorchRL's Collector over ``env``: ``steps_per_batch`` frames of every row per batch, until the
     longest episode can have ended (``env.max_steps``)."""
@@ -205,14 +218,8 @@ def make_collector(env, policy, steps_per_batch: int):
 
     B, steps_per_batch = env.batch_size[0], max(1, int(steps_per_batch))
     batches = -(-(env.max_steps + 1) // steps_per_batch)  # ceil: the last batch may run past max_steps
-    # no trajectory ids: nothing here reads them, and their update is part of the Collector's step.
-    # The env's device for policy, env and storage: without one the Collector strips the device off
-    # its carrier and the env copies the whole TensorDict onto its device every step.
-    # A policy without parameters (Stanley, the MPC) has no device to check: say so (trust_policy),
-    # or the Collector warns on every run.
     return Collector(env, policy, frames_per_batch=B * steps_per_batch, total_frames=B * steps_per_batch * batches,
-                     reset_at_each_iter=False, auto_register_policy_transforms=False, track_traj_ids=False,
-                     device=env.device, trust_policy=not any(True for _ in policy.parameters()))
+                     **collector_options(env, policy))
 
 
 class OneFrameDriver:

@@ -419,7 +419,9 @@ def test_f1_version_2_circuits_have_transitions_tight_corners_and_are_valid(vers
     unknown version is refused with its name."""
     from glc_torchrl.tracks import generate_f1_track
     from glc_torchrl.tracks.procedural import min_clearance_m
-    from glc_torchrl.tracks.procedural_f1 import MOTIFS_V2, TRANSITION_RANGE_M
+    from glc_torchrl.tracks.procedural_f1 import MOTIFS_V2, VERSIONS
+
+    TRANSITION_RANGE_M = VERSIONS[version]["transition_m"]
 
     tr = generate_f1_track(seed, ds_m=2.0, version=version)
     assert tr.name == f"procedural_f1v{version}_{seed}" and tr.meta["version"] == version

@@ -27,9 +27,9 @@ from .smoothing import smooth_closed_polyline
 from .track import Track, TrackError
 
 #: ``procedural_<seed>``: the seeded procedural circuit of that seed (``generate_procedural_track``);
-#: ``procedural_f1_<seed>``: one of F1 corner sequences (``generate_f1_track``); ``procedural_f1v2_<seed>``:
-#: its version 2 (the corner severity of real circuits)
-PROCEDURAL_NAME = re.compile(r"procedural_(?:(f1_)|f1v(\d+)_)?(\d+)")
+#: ``procedural_f1_<seed>``: one of F1 corner sequences (``generate_f1_track``); ``procedural_f1v<version>_<seed>``:
+#: a later version of that generator (2: the corner severity of real circuits, 3: and their density)
+PROCEDURAL_NAME = re.compile(r"procedural_(f1(?:v(\d+))?_)?(\d+)")
 
 __all__ = ["load_track", "read_geojson", "read_tumftm_csv", "lonlat_to_local_xy", "closure_tol_m"]
 
@@ -233,7 +233,7 @@ def load_track(
     verify: bool = True,
 ) -> Track:
     """Load one of `TRACK_NAMES`, a procedural circuit ``procedural_<seed>`` or
-    ``procedural_f1_<seed>`` / ``procedural_f1v2_<seed>`` (generated; the tuning circuits: ``generate_procedural_track``,
+    ``procedural_f1_<seed>`` / ``procedural_f1v<version>_<seed>`` (generated; the tuning circuits: ``generate_procedural_track``,
     ``generate_f1_track``) or a track file (.geojson/.json, .csv, .xodr) as a smooth `Track`.
 
     For a name, `source="auto"` takes the TUMFTM centre line (smoothed, with measured widths) where
@@ -253,10 +253,9 @@ def load_track(
         from .procedural_f1 import generate_f1_track
 
         seed = int(proc.group(3))
-        if proc.group(2) is not None:
-            return generate_f1_track(seed, ds_m=ds_m, width_m=default_width_m, version=int(proc.group(2)))
-        make = generate_f1_track if proc.group(1) else generate_procedural_track
-        return make(seed, ds_m=ds_m, width_m=default_width_m)
+        if proc.group(1):
+            return generate_f1_track(seed, ds_m=ds_m, width_m=default_width_m, version=int(proc.group(2) or 1))
+        return generate_procedural_track(seed, ds_m=ds_m, width_m=default_width_m)
     if text in TRACK_NAMES:
         if source == "auto":
             current = (text, "tumftm") in download.REGISTRY and text not in TUMFTM_OUTDATED_LAYOUTS
@@ -272,7 +271,7 @@ def load_track(
     looks_like_path = path.suffix != "" or os.sep in text or (os.altsep and os.altsep in text)
     if not looks_like_path:
         raise TrackError(f"unknown track {text!r}; valid names: {', '.join(TRACK_NAMES)}, procedural_<seed>, "
-                         "procedural_f1_<seed> or procedural_f1v2_<seed> (generated circuits), or a path to a .geojson/.csv/.xodr file")
+                         "procedural_f1_<seed> or procedural_f1v<version>_<seed> (generated circuits), or a path to a .geojson/.csv/.xodr file")
     if path.is_dir():
         raise TrackError(f"track file {path} is a folder; give a .geojson, .csv or .xodr file in it")
     if not path.is_file():

@@ -76,23 +76,24 @@ MOTIFS = {
 #: the ranges of versions 2 and 3 where they differ from ``MOTIFS`` (module doc)
 MOTIFS_V2 = {**MOTIFS, "hairpin": ((150.0, 180.0), (10.0, 25.0)), "chicane": ((25.0, 50.0), (11.0, 45.0)),
              "corner": ((45.0, 120.0), (20.0, 100.0))}
-#: versions 2 and 3: the length range (m) of each arc's entry and exit transition
-TRANSITION_RANGE_M = (0.0, 40.0)
-#: the straight between a chicane's two arcs (m), by version
-CHICANE_LINK_M = {1: (10.0, 30.0), 2: (0.0, 30.0), 3: (0.0, 30.0)}
-#: the smallest smoothed radius (m) a circuit may have, by version
-MIN_RADIUS_M = {1: 15.0, 2: 9.0, 3: 9.0}
 #: the pieces of constant curvature a transition is traced as
 _TRANSITION_PIECES = 12
 REQUIRED = ("hairpin", "chicane", "esses", "sweeper")
 #: motifs whose turn is scaled to close the heading (within their range)
 _ADJUSTABLE = ("hairpin", "sweeper", "corner")
 STRAIGHT_RANGE_M = (40.0, 900.0)
-#: the lap's layout by version: motifs per lap (low, high exclusive), the chance that a corner turns
-#: with the lap, the range the straights' target lengths are drawn from, and their bounds (m)
-LAYOUT = {1: {"motifs": (8, 13), "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M},
-          2: {"motifs": (8, 13), "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M},
-          3: {"motifs": (16, 23), "with_lap": 0.6, "straight_target_m": (20.0, 180.0), "straight_m": (15.0, 900.0)}}
+#: what each version draws (module doc): its motifs' ranges, the length range (m) of each arc's entry
+#: and exit transition (None: none), the straight between a chicane's arcs (m), motifs per lap (low,
+#: high exclusive), the chance that a corner turns with the lap, the range the straights' target
+#: lengths are drawn from and their bounds (m), and the smallest smoothed radius kept (m)
+VERSIONS = {
+    1: {"motifs": MOTIFS, "transition_m": None, "chicane_link_m": (10.0, 30.0), "motif_count": (8, 13),
+        "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M, "min_radius_m": 15.0},
+    2: {"motifs": MOTIFS_V2, "transition_m": (0.0, 40.0), "chicane_link_m": (0.0, 30.0), "motif_count": (8, 13),
+        "with_lap": 0.75, "straight_target_m": (80.0, 500.0), "straight_m": STRAIGHT_RANGE_M, "min_radius_m": 9.0},
+    3: {"motifs": MOTIFS_V2, "transition_m": (0.0, 40.0), "chicane_link_m": (0.0, 30.0), "motif_count": (16, 23),
+        "with_lap": 0.6, "straight_target_m": (20.0, 180.0), "straight_m": (15.0, 900.0), "min_radius_m": 9.0},
+}
 LENGTH_RANGE_M = (3000.0, 6500.0)
 MAX_ATTEMPTS = 400
 #: the gap left between the lap's end and start (the smoothing closes it)
@@ -100,12 +101,12 @@ CLOSURE_TOL_M = 0.05
 _STEP_M = 0.5
 
 
-def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> list[dict]:
-    """The version's number of motifs (``LAYOUT``; each its arcs as (signed turn rad, radius m, link m
-    after it)) in random order; versions 2 and 3 also draw each arc's transition length (``transitions_m``)."""
-    table = MOTIFS if version == 1 else MOTIFS_V2
-    layout = LAYOUT[version]
-    n = int(rng.integers(*layout["motifs"]))
+def _draw_motifs(rng: np.random.Generator, direction: int, spec: dict) -> list[dict]:
+    """A version's (``spec``, of ``VERSIONS``) motifs in random order, each its arcs as (signed turn
+    rad, radius m, link m after it) and each arc's transition length (``transitions_m``; 0 where the
+    version has none, drawing nothing)."""
+    table = spec["motifs"]
+    n = int(rng.integers(*spec["motif_count"]))
     kinds = list(REQUIRED) + list(rng.choice(["corner", "corner", "corner", "sweeper", "chicane", "esses"],
                                              size=n - len(REQUIRED)))
     rng.shuffle(kinds)
@@ -113,10 +114,10 @@ def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> 
     for kind in kinds:
         (t_lo, t_hi), (r_lo, r_hi) = table[kind]
         # most corners turn with the lap; some against it (S-bends)
-        sign = direction if (kind == "hairpin" or rng.random() < layout["with_lap"]) else -direction
+        sign = direction if (kind == "hairpin" or rng.random() < spec["with_lap"]) else -direction
         if kind == "chicane":
             turn, r = math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi)
-            gap = rng.uniform(*CHICANE_LINK_M[version])
+            gap = rng.uniform(*spec["chicane_link_m"])
             arcs = [(sign * turn, r, gap), (-sign * turn, r, 0.0)]
         elif kind == "esses":
             k = int(rng.integers(3, 5))
@@ -124,10 +125,9 @@ def _draw_motifs(rng: np.random.Generator, direction: int, version: int = 1) -> 
                      rng.uniform(0.0, 25.0) if i < k - 1 else 0.0) for i in range(k)]
         else:
             arcs = [(sign * math.radians(rng.uniform(t_lo, t_hi)), rng.uniform(r_lo, r_hi), 0.0)]
-        motif = {"kind": str(kind), "arcs": arcs}
-        if version >= 2:
-            motif["transitions_m"] = [float(rng.uniform(*TRANSITION_RANGE_M)) for _ in arcs]
-        motifs.append(motif)
+        e = spec["transition_m"]
+        transitions = [0.0] * len(arcs) if e is None else [float(rng.uniform(*e)) for _ in arcs]
+        motifs.append({"kind": str(kind), "arcs": arcs, "transitions_m": transitions})
     return motifs
 
 
@@ -198,8 +198,7 @@ def _trace(motifs: list[dict], straights: np.ndarray) -> tuple[np.ndarray, list[
     pts: list[np.ndarray] = []
     starts = []
     for m, L in zip(motifs, straights):
-        transitions = m.get("transitions_m", [0.0] * len(m["arcs"]))
-        for (turn, r, gap), e in zip(m["arcs"], transitions):
+        for (turn, r, gap), e in zip(m["arcs"], m["transitions_m"]):
             for piece_turn, piece_r in _pieces(turn, r, e):
                 seg, p, h = _arc(p, h, piece_turn, piece_r)
                 pts += seg
@@ -242,21 +241,20 @@ def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
     """A closed circuit of F1 corner sequences (module doc), identical for identical arguments;
     ``version`` 1 (``procedural_f1_<seed>``), 2 (``procedural_f1v2_<seed>``: the spread of corner
     severity of real circuits) or 3 (``procedural_f1v3_<seed>``: that, and their density of corners)."""
-    if version not in MIN_RADIUS_M:
+    if version not in VERSIONS:
         raise TrackError(f"procedural_f1 track: unknown version {version!r}; versions: "
-                         f"{', '.join(map(str, MIN_RADIUS_M))}")
-    table = MOTIFS if version == 1 else MOTIFS_V2
+                         f"{', '.join(map(str, VERSIONS))}")
+    spec = VERSIONS[version]
     name = f"procedural_f1_{seed}" if version == 1 else f"procedural_f1v{version}_{seed}"
     rng = np.random.default_rng(np.random.PCG64(int(seed)))
     for attempt in range(max_attempts):
         direction = 1 if rng.random() < 0.5 else -1
-        motifs = _draw_motifs(rng, direction, version)
-        layout = LAYOUT[version]
-        target = rng.uniform(*layout["straight_target_m"], len(motifs))
+        motifs = _draw_motifs(rng, direction, spec)
+        target = rng.uniform(*spec["straight_target_m"], len(motifs))
         target[int(rng.integers(len(motifs)))] = rng.uniform(600.0, 900.0)  # a start / finish straight
-        if not _close_heading(motifs, direction, rng, table):
+        if not _close_heading(motifs, direction, rng, spec["motifs"]):
             continue
-        L = _straights_that_close(motifs, target, layout["straight_m"])
+        L = _straights_that_close(motifs, target, spec["straight_m"])
         if L is None:
             continue
         path, starts, _ = _trace(motifs, L)
@@ -273,12 +271,11 @@ def generate_f1_track(seed: int, *, ds_m: float = 1.0, width_m: float = 12.0,
                 meta={"seed": int(seed), "version": int(version), "attempt": attempt, "clockwise": direction < 0,
                       "motifs": [{"kind": m["kind"],
                                   "arcs": [{"turn_rad": t, "radius_m": r, "link_m": g, "transition_m": e}
-                                           for (t, r, g), e in zip(m["arcs"], m.get("transitions_m",
-                                                                                      [0.0] * len(m["arcs"])))]}
+                                           for (t, r, g), e in zip(m["arcs"], m["transitions_m"])]}
                                  for m in motifs],
                       "straight_lengths_m": L.tolist()})
         except (TrackError, ValueError):
             continue
-        if drivable(track, min_radius_m=MIN_RADIUS_M[version]):
+        if drivable(track, min_radius_m=spec["min_radius_m"]):
             return track
     raise TrackError(f"{name}: no valid circuit for seed {seed} in {max_attempts} attempts")
