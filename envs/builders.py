@@ -162,7 +162,8 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
 GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
 #: the controller.* fields a GLC variant presets (null = the variant's value)
 VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame",
-                  "steer_rate_limit_rad_s", "horizon_loss", "rate_reduce")
+                  "steer_rate_limit_rad_s", "horizon_loss", "rate_reduce", "feedforward",
+                  "feedforward_steps")
 
 
 def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
@@ -244,7 +245,7 @@ def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: f
     infos)``, ``infos[i]`` for ``seeds[i]``."""
     import os
 
-    from glc_torchrl.controllers.glc import GraphLateralController, OnlineGLCLearner, resolve_variant
+    from glc_torchrl.controllers.glc import FEEDFORWARDS, GraphLateralController, OnlineGLCLearner, resolve_variant
     from glc_torchrl.learning import compiler_available
     from glc_torchrl.models.gvm import GraphVehicleModel
 
@@ -252,12 +253,15 @@ def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: f
                                          for k in VARIANT_FIELDS})
     if v["error"] not in GLC_ERRORS:
         raise ValueError(f"glc: unknown error {v['error']!r}; valid: {', '.join(GLC_ERRORS)}")
+    if v["feedforward"] not in FEEDFORWARDS:
+        raise ValueError(f"glc: unknown feedforward {v['feedforward']!r}; valid: {', '.join(FEEDFORWARDS)}")
     plant_name = plant_name or plant.name
     net = dict(hidden_dim=cfg.hidden_dim, heads=cfg.heads, num_layers=cfg.num_layers, out_dim=cfg.out_dim)
     kw = dict(gvm_epsilon=cfg.gvm_epsilon_m, glc_error=GLC_ERRORS[v["error"]], desired=v["desired"],
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
               horizon_steps=int(v["horizon_steps"]), steer_rate_limit_rad_s=float(v["steer_rate_limit_rad_s"]),
-              horizon_loss=str(v["horizon_loss"]), rate_reduce=str(v["rate_reduce"]))
+              horizon_loss=str(v["horizon_loss"]), rate_reduce=str(v["rate_reduce"]),
+              feedforward_steps=None if v["feedforward"] == "none" else float(v["feedforward_steps"]))
     compile_step = compiler_available() if cfg.compile is None else bool(cfg.compile)
 
     def fresh(seed: int) -> OnlineGLCLearner:  # the initial networks of controller.seed = seed

@@ -176,6 +176,10 @@ class GLCConfig(ControllerConfig):
     horizon_loss: Optional[str] = None
     # mean: the rate term averages the rollout's H steering rates | max: it takes each row's largest
     rate_reduce: Optional[str] = None
+    # none (paper) | curvature: the command adds the kinematic steer atan(l kappa) of the reference
+    # curvature feedforward_steps steps of v*t_s ahead of the car (models/glc.py)
+    feedforward: Optional[str] = None
+    feedforward_steps: Optional[float] = in_range(None, "[0, 100]")
     hidden_dim: int = in_range(32, "[1, 4096]")
     heads: int = in_range(2, "[1, 64]")
     num_layers: int = in_range(2, "[1, 64]")

@@ -295,6 +295,38 @@ def test_rate_limited_glc_command_moves_at_most_the_limit_per_step(stadium_track
         GLCLoss(glc, gvm, 0.1, steer_rate_limit_rad_s=-1.0)
 
 
+def test_curvature_feedforward_adds_the_kinematic_steer_of_the_curvature_ahead(stadium_track):
+    """``feedforward_steps`` n: the command is 2 w + atan(l kappa(s + n v t_s)); with the network's
+    output zeroed, the command is the kinematic steer of the track's curvature n steps ahead (the
+    stadium's straight, its arc of radius 40 m, and the step between them, left out by 3 m)."""
+    env = _env(stadium_track, "kinematic", 1, start_s_m=120.0)
+    ro = env.rollout(60, compose(StanleySine(), make_pid()), break_when_any_done=False).reshape(-1)
+    gvm, glc = _nets(out_init_scale=0.0)  # w = 0 everywhere
+    n = 6.0
+    off, _ = glc.command(ro, 0.1, "lookahead", 3.0)
+    ff, _ = glc.command(ro, 0.1, "lookahead", 3.0, feedforward_steps=n)
+    at_car, _ = glc.command(ro, 0.1, "lookahead", 3.0, feedforward_steps=0.0)
+    assert torch.equal(off, torch.zeros_like(off))
+    kappa_car = stadium_track.sample(ro["progress_s_m"])["curvature_1_m"]
+    near = ((ro["progress_s_m"] - 150.0).abs() > 3.0)
+    torch.testing.assert_close(at_car.double()[near], torch.atan(ro["params", "wheelbase_m"] * kappa_car)[near],
+                               rtol=0, atol=1e-5)
+    s_q = ro["progress_s_m"] + n * 0.1 * ro["speed_m_s"]
+    kappa = stadium_track.sample(s_q)["curvature_1_m"]
+    expect = torch.atan(ro["params", "wheelbase_m"] * kappa)
+    away = (s_q - 150.0).abs() > 3.0
+    assert away.sum() > 20 and (kappa[away] > 0).any() and (kappa[away] == 0).any()
+    torch.testing.assert_close(ff.double()[away], expect[away], rtol=0, atol=1e-5)
+    gvm, glc = _nets()
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=3, horizon_steps=3)
+    loss = GLCLoss(glc, gvm, 0.1, feedforward_steps=n, **kw)(ro)["loss_glc"]
+    loss.backward()  # the rollout sees the whole command; the gradient reaches the network
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in glc.parameters())
+    assert float(loss.detach()) != float(GLCLoss(glc, gvm, 0.1, **kw)(ro)["loss_glc"].detach())
+    with pytest.raises(ValueError, match="feedforward_steps"):
+        GLCLoss(glc, gvm, 0.1, feedforward_steps=-1.0)
+
+
 def test_every_step_horizon_loss_averages_the_previewed_path(stadium_track):
     ro = _stream(stadium_track, 20)
     gvm, glc = _nets()
@@ -343,13 +375,17 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
     p = glc_checkpoint_path(cfg.controller, nominal, "dynamic", 0.1, "tesla_model3")
     assert p.parent == tmp_path / "cache" / "checkpoints" and "improved_tesla_model3_dynamic" in p.name
     for change in (["controller.variant=paper"], ["controller.rate_weight=0.5"], ["controller.pretrain_steps=81"],
-                   ["controller.steer_rate_limit_rad_s=0.2"]):
+                   ["controller.steer_rate_limit_rad_s=0.2"], ["controller.feedforward=curvature"]):
         assert glc_checkpoint_path(_glc_cfg(change).controller, nominal, "dynamic", 0.1, "tesla_model3") != p
     assert glc_checkpoint_path(_glc_cfg(["controller.lr_glc=1e-3"]).controller, nominal, "dynamic", 0.1,
                                "tesla_model3") == p  # online-only settings share the checkpoint
     # a setting added later, at its off value, keeps the files made before it existed
     assert glc_checkpoint_path(_glc_cfg(["controller.steer_rate_limit_rad_s=0"]).controller, nominal, "dynamic",
                                0.1, "tesla_model3") == p
+    assert glc_checkpoint_path(_glc_cfg(["controller.feedforward=none", "controller.feedforward_steps=0"]).controller,
+                               nominal, "dynamic", 0.1, "tesla_model3") == p
+    with pytest.raises(ValueError, match="unknown feedforward 'preview'"):
+        run(_glc_cfg(["controller.feedforward=preview"]), tmp_path / "ff")
     prius = make_params(get_vehicle("toyota_prius"), 1, dtype=torch.float64)
     assert glc_checkpoint_path(cfg.controller, prius, "dynamic", 0.1, "toyota_prius") != p
     assert glc_checkpoint_path(_glc_cfg(["controller.checkpoint=none"]).controller, nominal, "dynamic", 0.1) is None

@@ -24,6 +24,7 @@ __all__ = [
     "GLC_OUT_KEYS",
     "GLC_VARIANTS",
     "LATER_SETTING_DEFAULTS",
+    "FEEDFORWARDS",
     "OnlineGLCLearner",
     "resolve_variant",
 ]
@@ -41,7 +42,10 @@ GLC_OUT_KEYS = ["steer_cmd_rad"]
 #: variant settings added after checkpoints and results existed, with the value that reproduces the
 #: older behaviour (every preset's): at that value they stay out of the checkpoint hash (older files
 #: stay valid), and a results.json without them reads as that value
-LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean"}
+LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean",
+                                          "feedforward": "none", "feedforward_steps": 0.0}
+#: the command's feedforward (``controller.feedforward``; models/glc.py)
+FEEDFORWARDS = ("none", "curvature")
 
 #: named presets of the GLC's open choices (``controller.variant``); see ARCHITECTURE.md
 GLC_VARIANTS: dict[str, dict[str, Any]] = {

@@ -3,7 +3,15 @@
     phi_c   = G2O_c(G_c)                                  (GLC_SPEC: 4 current + 4 desired nodes)
     w       = MLP_c((phi_c^desired)^f - (phi_c^current)^f)   (4 M -> 1)
     delta_k = clamp(2 w, -1, 1)  (rad)
+    delta_k = clamp(2 w + atan(l kappa(s + n v t_s)), -1, 1)  (ours, ``feedforward_steps`` n, None = off)
     delta_k <- delta_{k-1} + clamp(delta_k - delta_{k-1}, -r t_s, r t_s)  (ours, ``steer_rate_limit_rad_s`` r > 0)
+
+**Curvature feedforward (ours).** With n given (>= 0) the network's output is added to the
+kinematic steer ``atan(l kappa)`` of the reference curvature n steps of ``v t_s`` ahead of the car's
+progress (``ref_window``, wheelbase l); the paper's MPC steers within 1-2 mrad (rms) of it at n = 0
+(docs/design_record.md). The network then learns the feedback around a command that already turns into a corner as
+the path does, as an MPC's reference steer; the loss and its GVM rollout see the whole command, so
+the gradient reaching the network is unchanged (d delta / d w = 2 inside the clamp).
 
 **Rate-limited command (ours).** With r > 0 the command moves from the previous one by at most
 r t_s per step, so the steering rate is bounded by construction; the GVM rollout of the loss sees
@@ -29,8 +37,9 @@ from torch import Tensor, nn
 from glc_torchrl.models.g2o import G2O, EdgeType, flatten_nodes
 from glc_torchrl.models.graphs import desired_from_td, glc_inputs_from_td, make_glc_spec
 from glc_torchrl.models.gvm import make_mlp
+from glc_torchrl.reference import REF_CURVATURE, interpolate_window
 
-__all__ = ["GraphLateralController", "hardtanh2", "rate_limited"]
+__all__ = ["GraphLateralController", "curvature_feedforward", "hardtanh2", "rate_limited"]
 
 
 def hardtanh2(w: Tensor) -> Tensor:
@@ -44,6 +53,15 @@ def rate_limited(delta: Tensor, prev: Tensor, max_step_rad: float) -> Tensor:
     c = float(max_step_rad)
     limited = prev + torch.clamp(delta - prev, -c, c)
     return delta + (limited - delta).detach()
+
+
+def curvature_feedforward(rows: Mapping, t_s: float, steps: float) -> Tensor:
+    """``atan(l kappa)`` [N] float32 (rad): the kinematic steer of the reference curvature ``steps``
+    periods of ``v t_s`` ahead of the car's progress, on the rows' ``ref_window`` (wheelbase ``l``
+    from ``params``)."""
+    s_q = rows["progress_s_m"] + float(steps) * float(t_s) * rows["speed_m_s"].clamp_min(0.0)
+    kappa = interpolate_window(rows["ref_window"], s_q)[..., REF_CURVATURE]
+    return torch.atan(rows["params"]["wheelbase_m"] * kappa).float()
 
 
 class GraphLateralController(nn.Module):
@@ -81,15 +99,19 @@ class GraphLateralController(nn.Module):
         return hardtanh2(self.raw(x, edge_attr))
 
     def command(self, rows: Mapping, t_s: float, desired: str = "algorithm1", lookahead_steps: float = 1.0,
-                steer_rate_limit_rad_s: float = 0.0) -> tuple[Tensor, Tensor]:
+                steer_rate_limit_rad_s: float = 0.0, feedforward_steps: float | None = None) -> tuple[Tensor, Tensor]:
         """``(delta [N] float32 rad, Y_d [N, 6])`` for the observation rows (env keys, batch [N]).
 
         ``desired``/``lookahead_steps``: how Y_d is chosen (``graphs.desired_from_td``).
         ``steer_rate_limit_rad_s`` > 0: the command rate-limited from ``prev_steer_cmd_rad`` (module doc).
+        ``feedforward_steps`` (None = off): the curvature feedforward n steps ahead (module doc).
         """
         y_d = desired_from_td(rows, desired, t_s, lookahead_steps)
         x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d)
-        delta = self(x, ea)
+        if feedforward_steps is not None:
+            delta = torch.clamp(2.0 * self.raw(x, ea) + curvature_feedforward(rows, t_s, feedforward_steps), -1.0, 1.0)
+        else:
+            delta = self(x, ea)
         if steer_rate_limit_rad_s > 0.0:
             delta = rate_limited(delta, rows["prev_steer_cmd_rad"].to(delta.dtype), steer_rate_limit_rad_s * float(t_s))
         return delta, y_d
