@@ -8,7 +8,7 @@
 
 **Curvature feedforward (ours).** With n given (>= 0) the network's output is added to the
 kinematic steer ``atan(l kappa)`` of the reference curvature n steps of ``v t_s`` ahead of the car's
-progress (``ref_window``, wheelbase l); the paper's MPC steers within 1-2 mrad (rms) of it at n = 0
+progress (``ref_window``, wheelbase l); the paper's MPC steers within 1 mrad (rms) of it at n = 0
 (docs/design_record.md). The network then learns the feedback around a command that already turns into a corner as
 the path does, as an MPC's reference steer; the loss and its GVM rollout see the whole command, so
 the gradient reaching the network is unchanged (d delta / d w = 2 inside the clamp).
