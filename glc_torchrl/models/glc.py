@@ -37,7 +37,7 @@ from torch import Tensor, nn
 from glc_torchrl.models.g2o import G2O, EdgeType, flatten_nodes
 from glc_torchrl.models.graphs import desired_from_td, glc_inputs_from_td, make_glc_spec
 from glc_torchrl.models.gvm import make_mlp
-from glc_torchrl.reference import REF_CURVATURE, interpolate_window
+from glc_torchrl.reference import REF_CURVATURE
 
 __all__ = ["GraphLateralController", "curvature_feedforward", "hardtanh2", "rate_limited"]
 
@@ -59,8 +59,7 @@ def curvature_feedforward(rows: Mapping, t_s: float, steps: float) -> Tensor:
     """``atan(l kappa)`` [N] float32 (rad): the kinematic steer of the reference curvature ``steps``
     periods of ``v t_s`` ahead of the car's progress, on the rows' ``ref_window`` (wheelbase ``l``
     from ``params``)."""
-    s_q = rows["progress_s_m"] + float(steps) * float(t_s) * rows["speed_m_s"].clamp_min(0.0)
-    kappa = interpolate_window(rows["ref_window"], s_q)[..., REF_CURVATURE]
+    kappa = desired_from_td(rows, "lookahead", t_s, steps)[..., REF_CURVATURE]  # the reference point n steps ahead
     return torch.atan(rows["params"]["wheelbase_m"] * kappa).float()
 
 
@@ -108,10 +107,10 @@ class GraphLateralController(nn.Module):
         """
         y_d = desired_from_td(rows, desired, t_s, lookahead_steps)
         x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d)
-        if feedforward_steps is not None:
-            delta = torch.clamp(2.0 * self.raw(x, ea) + curvature_feedforward(rows, t_s, feedforward_steps), -1.0, 1.0)
-        else:
-            delta = self(x, ea)
+        w = self.raw(x, ea)
+        if feedforward_steps is not None:  # hardtanh2(w + ff / 2) = clamp(2 w + ff, -1, 1): scaling by 2 is exact
+            w = w + 0.5 * curvature_feedforward(rows, t_s, feedforward_steps)
+        delta = hardtanh2(w)
         if steer_rate_limit_rad_s > 0.0:
             delta = rate_limited(delta, rows["prev_steer_cmd_rad"].to(delta.dtype), steer_rate_limit_rad_s * float(t_s))
         return delta, y_d
