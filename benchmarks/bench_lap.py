@@ -10,14 +10,16 @@ or for online learners launch/run.py's OneFrameDriver ("outside the controller" 
 recorder; the per-step figures leave out the env's compile, printed beside them). Then the Collector alone: the same env driven by a
 policy that only writes a constant command, through the Collector at the run's frames per batch,
 at one frame per batch (online learners), and by a plain ``env.step`` / ``step_mdp`` loop; and
-PendulumEnv with a random policy through the Collector at the run's frames per batch, right before
-and right after the Stanley lap (the ratio is against their mean: the speed of a shared machine
-drifts between minutes). Tracks from GLC_TRACKS_DIR; one torch thread.
+PendulumEnv with a random policy through the Collector at the run's frames per batch, before the
+first of ``--laps`` Stanley laps and after each (each lap's ratio is against the mean of the two
+beside it, and the median over the laps is the figure: the speed of a shared machine drifts
+between minutes). Tracks from GLC_TRACKS_DIR; one torch thread.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -126,18 +128,22 @@ def main() -> None:
     ap.add_argument("--env-compile", action="store_true", help="env.compile=true for the laps and the Collector runs")
     ap.add_argument("--glc-steps", type=int, default=0, help="also run controller=glc for this many steps (0: no)")
     ap.add_argument("--steps", type=int, default=1500, help="steps of the Collector-only and Pendulum runs")
+    ap.add_argument("--laps", type=int, default=3, help="Stanley laps, each between two PendulumEnv runs")
     args = ap.parse_args()
     torch.set_num_threads(1)
     env_o = [f"env.compile={str(args.env_compile).lower()}"]
     fpb = int(_compose([]).run.steps_per_batch)
     print(f"torch {torch.__version__}, 1 thread, track {args.track}, env.compile={args.env_compile}, "
           f"run.steps_per_batch={fpb}")
-    # PendulumEnv right before and right after the Stanley lap: this machine's speed drifts between
-    # minutes, and the ratio is taken against the mean of the two
-    pend_before = pendulum(fpb, args.steps)
-    laps = {"stanley (full lap, MCAP on)": run_lap(["controller=stanley", f"track={args.track}", *env_o])}
-    pend_after = pendulum(fpb, args.steps)
-    pend = 0.5 * (pend_before + pend_after)
+    # PendulumEnv before the first Stanley lap and after each: this machine's speed drifts between
+    # minutes, so each lap's ratio is taken against the mean of the two runs beside it
+    pends = [pendulum(fpb, args.steps)]
+    laps, ratios = {}, []
+    for i in range(args.laps):
+        lap = run_lap(["controller=stanley", f"track={args.track}", *env_o])
+        pends.append(pendulum(fpb, args.steps))
+        laps[f"stanley (full lap {i + 1}, MCAP on)"] = lap
+        ratios.append((lap["steps_per_s"], lap["steady_steps_per_s"], 0.5 * (pends[-2] + pends[-1])))
     if args.glc_steps:
         laps[f"glc ({args.glc_steps} steps, MCAP on)"] = run_lap(
             ["controller=glc", f"track={args.track}", f"run.max_steps={args.glc_steps}", *env_o])
@@ -158,14 +164,16 @@ def main() -> None:
     print("|---|---|---|")
     for name, v in costs.items():
         print(f"| TrackEnv, {name} | {v:.0f} | {1e3 / v:.3f} |")
-    for when, v in (("before the Stanley lap", pend_before), ("after it", pend_after)):
+    for i, v in enumerate(pends):
+        when = "before the first Stanley lap" if i == 0 else f"after Stanley lap {i}"
         print(f"| PendulumEnv + RandomPolicy, collector_fpb{fpb}, {when} | {v:.0f} | {1e3 / v:.3f} |")
-    lap = laps["stanley (full lap, MCAP on)"]
-    stan, steady = lap["steps_per_s"], lap["steady_steps_per_s"]
-    print(f"\nStanley lap / PendulumEnv steps/s (the mean of before and after): {stan:.0f} / {pend:.0f} = {stan / pend:.2f}; the env's compile "
-          f"({lap['env_compile_s']:.1f} s, once per process) left out: {steady:.0f} / {pend:.0f} = {steady / pend:.2f} "
-          "(goal >= 0.5)")
-
+    print("\nStanley lap / PendulumEnv steps/s (the mean of the runs before and after that lap; "
+          "the env's compile, once per process, left out in the second figure):")
+    for i, (stan, steady, pend) in enumerate(ratios):
+        print(f"  lap {i + 1}: {stan:.0f} / {pend:.0f} = {stan / pend:.2f}; without the env's compile "
+              f"{steady:.0f} / {pend:.0f} = {steady / pend:.2f}")
+    med = statistics.median(steady / pend for _, steady, pend in ratios)
+    print(f"  median over the {len(ratios)} laps, the env's compile left out: {med:.2f} (goal >= 0.5)")
 
 if __name__ == "__main__":
     main()

@@ -30,8 +30,18 @@ RUNNING, LAP_COMPLETED, OFF_TRACK, NON_FINITE, MAX_STEPS = range(5)
 WHEEL_ORDER = ("front_left", "front_right", "rear_left", "rear_right")
 
 #: ``td["truth", k]``: the true values of observed quantities that an observation perturbation can
-#: change (the metrics, the trace and the MCAP read these; equal to the observed ones otherwise).
+#: change (the metrics, the trace and the MCAP read these). Only an env with an observation kind
+#: holds them; in any other the observed values are the true ones, and six leaves fewer a frame
+#: save the Collector, step_mdp and the compiled step a few percent of a step (docs/results/env_speed.md).
 TRUTH_KEYS = ("pose", "speed_m_s", "frenet_s_m", "lateral_error_m", "heading_error_rad", "curvature_1_m")
+
+
+def true_values(td: TensorDictBase) -> TensorDictBase:
+    """Where ``TRUTH_KEYS`` are read from: ``td["truth"]`` if the env that made ``td`` has an
+    observation perturbation, else ``td`` itself (its observation is the truth)."""
+    return td.get("truth", td)
+
+
 #: observed keys computed from the measured pose / speed (the rest: from the plant's true state)
 MEASURED_KEYS = ("pose", "speed_m_s", "wheels_xy_m", "wheels_heading_rad", "wheels_sd_m", "frenet_s_m",
                  "lateral_error_m", "heading_error_rad", "front_lateral_error_m", "front_heading_error_rad",
@@ -205,6 +215,10 @@ class TrackEnv(EnvBase):
             # per kind its weight w(t) at the observation's time, and the memory of action kinds
             extra["perturb_weight"] = Composite({c.kind: scalar() for c in self.perturbations}, shape=B,
                                                 device=self.device)
+        if self._observation_kinds:
+            extra["truth"] = Composite(pose=Unbounded(shape=(*B, 3), **f64), speed_m_s=scalar(), frenet_s_m=scalar(),
+                                       lateral_error_m=scalar(), heading_error_rad=scalar(), curvature_1_m=scalar(),
+                                       shape=B, device=self.device)
         if self._memory_template is not None:
             extra["perturb_memory"] = composite_like(self._memory_template)
         self.observation_spec = Composite(
@@ -231,9 +245,6 @@ class TrackEnv(EnvBase):
             terminated_reason=Unbounded(shape=B, dtype=torch.int64, device=self.device),
             lap_completed=Binary(n=1, shape=(*B, 1), dtype=torch.bool, device=self.device),
             plant_state=Unbounded(shape=(*B, self.plant.state_dim), **f64),
-            truth=Composite(pose=Unbounded(shape=(*B, 3), **f64), speed_m_s=scalar(), frenet_s_m=scalar(),
-                            lateral_error_m=scalar(), heading_error_rad=scalar(), curvature_1_m=scalar(),
-                            shape=B, device=self.device),
             **extra,
             shape=B,
             device=self.device,
@@ -315,7 +326,7 @@ class TrackEnv(EnvBase):
             plant_params = self._plant_params(params, step_count.to(self.dtype) * self.dt_s)
             obs_params = self._observed_params(params, step_count + 1)
         body = self._body(params)
-        prev_s = td.get(("truth", "frenet_s_m"))
+        prev_s = true_values(td).get("frenet_s_m")
         progress_prev = td.get("progress_s_m")
         t_prev = td.get("t_s")
         if self._fused is not None:
@@ -571,7 +582,7 @@ class TrackEnv(EnvBase):
     def _assemble(self, state, o, true, progress, ahead, params, t, steps, steer_cmd, body, end,
                   memory, weights: dict | None = None) -> TensorDictBase:
         """Everything a controller sees: the true observation, or where an observation perturbation
-        acts, the one computed from the measured pose and speed; the true values under ``truth``;
+        acts, the one computed from the measured pose and speed, and then the true values under ``truth``;
         the termination entries of ``end`` (``_termination``) and the action kinds' ``memory``."""
         seen = {k: v for k, v in true.items() if k not in ("width_left_m", "width_right_m")}
         if weights is None:
@@ -597,9 +608,10 @@ class TrackEnv(EnvBase):
             "terminated_reason": end["reason"],
             "lap_completed": end["lap_completed"],
             "plant_state": state,
-            "truth": TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device),
             "terminated": end["terminated"], "truncated": end["truncated"], "done": end["done"],
         }
+        if self._observation_kinds:
+            data["truth"] = TensorDict({k: true[k] for k in TRUTH_KEYS}, batch_size=self.batch_size, device=self.device)
         if "reward" in end:
             data["reward"] = end["reward"]
         if weights:

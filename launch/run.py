@@ -35,7 +35,7 @@ import glc_torchrl.config  # noqa: E402,F401  (registers the structured configs)
 from envs.builders import make_env, make_perturbed_params, make_plant, make_policy, make_world  # noqa: E402
 from envs.perturbations import from_config, label_of  # noqa: E402
 from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
-from envs.track_env import TERMINATION_REASONS  # noqa: E402
+from envs.track_env import TERMINATION_REASONS, true_values  # noqa: E402
 from glc_torchrl.allocator import keep_freed_memory  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
 from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
@@ -266,32 +266,35 @@ class _Recorder:
         #: 1 for the Collector, whose batches already hold run.steps_per_batch frames.
         self.frames_per_flush = max(1, int(frames_per_flush))
         self._pending: list[dict[str, torch.Tensor]] = []  # steps_seen - steps_logged frames
+        self._one_frame = False  # whether the batches are one frame per row ([B] entries)
+        self._rows_running = batch  # rows without a done yet
         self.steps_logged = 0
 
     @property
     def all_done(self) -> bool:
-        return bool((self.length >= 0).all())
+        return self._rows_running == 0
 
     def add(self, batch, mcap) -> int:
         """``batch``: [B, T] (a Collector's) or [B], one frame per row (``OneFrameDriver``'s)."""
-        # [B, T, ...]: only the recorded entries get the time dimension, not the whole frame
-        get = (lambda src, key: src.get(key).unsqueeze(1)) if batch.batch_dims == 1 else \
-            (lambda src, key: src.get(key))
-        nxt = batch.get("next")
-        truth = nxt.get("truth")
-        frame = {k: get(batch, k) for k in self.KEYS_ROOT}
-        frame.update({k: get(nxt, k) for k in self.KEYS_NEXT})
-        frame.update({k: get(truth, k) for k in self.KEYS_TRUTH})
+        # one pass over each level's entries (a dict of them costs about what two gets do); a
+        # one-frame batch's [B] entries are held as they are and stacked along time at the flush
+        root, nxt = dict(batch.items()), batch.get("next")
+        truth, nxt = dict(true_values(nxt).items()), dict(nxt.items())
+        frame = {k: root[k] for k in self.KEYS_ROOT}
+        frame.update({k: nxt[k] for k in self.KEYS_NEXT})
+        frame.update({k: truth[k] for k in self.KEYS_TRUTH})
         if self.kinds:
-            weights = nxt.get("perturb_weight")
-            frame.update({f"perturb_{k}": get(weights, k) for k in self.kinds})
-        T = frame["t_s"].shape[1]
+            weights = nxt["perturb_weight"]
+            frame.update({f"perturb_{k}": weights.get(k) for k in self.kinds})
+        self._one_frame = batch.batch_dims == 1
+        T = 1 if self._one_frame else frame["t_s"].shape[1]
         done = frame["done"].reshape(self.batch, T)
         if done.any():
             done = done.cpu().numpy()
             for i in range(self.batch):
                 if self.length[i] < 0 and done[i].any():
                     self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
+                    self._rows_running -= 1
         self._pending.append(frame)
         self.steps_seen += T
         if self.steps_seen - self.steps_logged >= self.frames_per_flush or self.all_done:
@@ -303,8 +306,12 @@ class _Recorder:
         if not self._pending:
             return
         frames, self._pending = self._pending, []
-        chunk = {k: (frames[0][k] if len(frames) == 1 else torch.cat([f[k] for f in frames], dim=1))
-                 .detach().cpu().numpy() for k in frames[0]}
+        if self._one_frame:  # [B, ...] each: along a new time dimension
+            chunk = {k: torch.stack([f[k] for f in frames], dim=1) for k in frames[0]}
+        else:  # [B, T, ...] each
+            chunk = {k: frames[0][k] if len(frames) == 1 else torch.cat([f[k] for f in frames], dim=1)
+                     for k in frames[0]}
+        chunk = {k: v.detach().cpu().numpy() for k, v in chunk.items()}
         T = chunk["t_s"].shape[1]
         if mcap is not None:
             _log_chunk(mcap, chunk, 0, self.steps_logged,

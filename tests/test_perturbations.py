@@ -24,7 +24,7 @@ from envs.perturbations.steer_offset import SteerOffset
 from envs.perturbations.steer_rate_limit import SteerRateLimit
 from envs.plants import make_plant
 from envs.run_checks import check_run_config
-from envs.track_env import TrackEnv
+from envs.track_env import TRUTH_KEYS, TrackEnv, true_values
 from glc_torchrl.reference import build_reference
 from glc_torchrl.validation import ConfigValueError, field_range, numeric_fields
 from glc_torchrl.vehicles import get_vehicle, make_params
@@ -236,6 +236,20 @@ def test_steer_rate_limit_bounds_the_change_of_the_passed_command(stadium_track)
     passed = torch.stack(passed, dim=1)
     assert passed[0].tolist() == [0.2] * 10
     assert passed[1].tolist() == pytest.approx([0.03 * (k + 1) for k in range(6)] + [0.2] * 4)
+
+
+def test_only_an_env_with_an_observation_kind_holds_the_truth_apart(stadium_track):
+    """Without an observation kind the observation is the truth: no ``truth`` entry in the spec or
+    the frames, and ``true_values`` reads the observation itself; with one, ``truth`` is there."""
+    plain = _env(stadium_track, ["none", "D1", "D2"], "dynamic")
+    assert "truth" not in plain.observation_spec.keys()
+    ro = _open_loop(plain, lambda k: torch.full((1,), 0.05), 5)
+    assert "truth" not in ro.keys() and true_values(ro) is ro
+    sensed = _env(stadium_track, ["none", [SensorBias(lateral_m=0.2)]], "dynamic")
+    assert set(sensed.observation_spec["truth"].keys()) == set(TRUTH_KEYS)
+    ro = _open_loop(sensed, lambda k: torch.zeros(1), 5)  # straight ahead on the straight
+    assert true_values(ro) is ro["truth"]
+    assert torch.allclose(ro["truth", "lateral_error_m"][1] + 0.2, ro["lateral_error_m"][1], atol=1e-6)
 
 
 def test_sensor_perturbations_change_what_the_controller_sees_not_the_truth(stadium_track):
