@@ -229,7 +229,7 @@ class OneFrameDriver:
     The same calls in the same order as the Collector's rollout: policy (without autograd), step,
     reset of done rows. A batch is the env's own [B] TensorDict (its consumers, the learners'
     ``read_rows`` and the recorder, read [B] and [B, T] alike): giving it the Collector's [B, 1]
-    shape would unsqueeze each of its ~100 leaves every step."""
+    shape would unsqueeze each of its ~80-100 leaves every step."""
 
     def __init__(self, env, policy):
         self.env, self.policy = env, policy
