@@ -215,10 +215,6 @@ class TrackEnv(EnvBase):
             # per kind its weight w(t) at the observation's time, and the memory of action kinds
             extra["perturb_weight"] = Composite({c.kind: scalar() for c in self.perturbations}, shape=B,
                                                 device=self.device)
-        if self._observation_kinds:
-            extra["truth"] = Composite(pose=Unbounded(shape=(*B, 3), **f64), speed_m_s=scalar(), frenet_s_m=scalar(),
-                                       lateral_error_m=scalar(), heading_error_rad=scalar(), curvature_1_m=scalar(),
-                                       shape=B, device=self.device)
         if self._memory_template is not None:
             extra["perturb_memory"] = composite_like(self._memory_template)
         self.observation_spec = Composite(
@@ -249,6 +245,9 @@ class TrackEnv(EnvBase):
             shape=B,
             device=self.device,
         )
+        if self._observation_kinds:  # the true values of the observed keys, specified as those are
+            self.observation_spec["truth"] = Composite({k: self.observation_spec[k].clone() for k in TRUTH_KEYS},
+                                                       shape=B, device=self.device)
         # The physical parameters are an input the env reads, not something a step produces: TorchRL's
         # state spec. A step does not write them into "next"; step_mdp carries the root's forward
         # (a third fewer leaves per frame for step_mdp and the Collector); reset returns them.

@@ -266,35 +266,32 @@ class _Recorder:
         #: 1 for the Collector, whose batches already hold run.steps_per_batch frames.
         self.frames_per_flush = max(1, int(frames_per_flush))
         self._pending: list[dict[str, torch.Tensor]] = []  # steps_seen - steps_logged frames
-        self._one_frame = False  # whether the batches are one frame per row ([B] entries)
-        self._rows_running = batch  # rows without a done yet
         self.steps_logged = 0
 
     @property
     def all_done(self) -> bool:
-        return self._rows_running == 0
+        return bool((self.length >= 0).all())
 
     def add(self, batch, mcap) -> int:
         """``batch``: [B, T] (a Collector's) or [B], one frame per row (``OneFrameDriver``'s)."""
         # one pass over each level's entries (a dict of them costs about what two gets do); a
         # one-frame batch's [B] entries are held as they are and stacked along time at the flush
-        root, nxt = dict(batch.items()), batch.get("next")
-        truth, nxt = dict(true_values(nxt).items()), dict(nxt.items())
+        root, next_td = dict(batch.items()), batch.get("next")
+        nxt, truth_td = dict(next_td.items()), true_values(next_td)
+        truth = nxt if truth_td is next_td else dict(truth_td.items())
         frame = {k: root[k] for k in self.KEYS_ROOT}
         frame.update({k: nxt[k] for k in self.KEYS_NEXT})
         frame.update({k: truth[k] for k in self.KEYS_TRUTH})
         if self.kinds:
             weights = nxt["perturb_weight"]
             frame.update({f"perturb_{k}": weights.get(k) for k in self.kinds})
-        self._one_frame = batch.batch_dims == 1
-        T = 1 if self._one_frame else frame["t_s"].shape[1]
+        T = 1 if batch.batch_dims == 1 else frame["t_s"].shape[1]
         done = frame["done"].reshape(self.batch, T)
         if done.any():
             done = done.cpu().numpy()
             for i in range(self.batch):
                 if self.length[i] < 0 and done[i].any():
                     self.length[i] = self.steps_seen + int(np.argmax(done[i])) + 1
-                    self._rows_running -= 1
         self._pending.append(frame)
         self.steps_seen += T
         if self.steps_seen - self.steps_logged >= self.frames_per_flush or self.all_done:
@@ -306,7 +303,7 @@ class _Recorder:
         if not self._pending:
             return
         frames, self._pending = self._pending, []
-        if self._one_frame:  # [B, ...] each: along a new time dimension
+        if frames[0]["t_s"].dim() == 1:  # one frame per row, [B, ...] each: along a new time dimension
             chunk = {k: torch.stack([f[k] for f in frames], dim=1) for k in frames[0]}
         else:  # [B, T, ...] each
             chunk = {k: frames[0][k] if len(frames) == 1 else torch.cat([f[k] for f in frames], dim=1)
