@@ -263,6 +263,38 @@ def test_vmap_ensemble_equals_separate_models(spec):
             assert_close_across_paths(g[i], named[n], steps=6, scale=g_scale, msg=f"{i} grad {n}")
 
 
+def test_a_g2o_reads_its_segment_of_the_flat_weights_as_its_parameters():
+    """``FlatLayout`` gives a G2O its parameters as one segment of the learner's flat vector (no view
+    per parameter, no concatenation in its forward): the same outputs and gradients as the module's
+    own parameters, for one learner and for E learners under vmap."""
+    from glc_torchrl.learning.stacked_weights import FlatLayout
+    from glc_torchrl.models.g2o import FLAT_WEIGHTS
+    from glc_torchrl.models.glc import GraphLateralController
+
+    torch.manual_seed(0)
+    glc = GraphLateralController(16, 2, 2, 8)
+    layout = FlatLayout(glc)
+    w = layout.flatten(glc).requires_grad_()
+    named = layout.unflatten(w)
+    assert f"g2o.{FLAT_WEIGHTS}" in named and not any(k.startswith("g2o.layers.") for k in named)
+    assert named[f"g2o.{FLAT_WEIGHTS}"].numel() == sum(p.numel() for p in glc.g2o.parameters())
+    assert sum(v.numel() for v in named.values()) == layout.size
+    x, e = random_inputs(glc.spec, 3, dtype=torch.float32)
+    out = torch.func.functional_call(glc, named, (x, e))
+    ref = glc(x, e)
+    assert_close_across_paths(out, ref, steps=3)
+    (g,) = torch.autograd.grad((out ** 2).sum(), w)
+    ref_g = torch.autograd.grad((ref ** 2).sum(), list(glc.parameters()))
+    ref_g = torch.cat([t.reshape(-1) for t in ref_g])
+    assert_close_across_paths(g, ref_g, steps=8, scale=float(ref_g.abs().max()))
+    # E learners: each row of [E, P] under vmap is that learner's own module
+    models = [GraphLateralController(16, 2, 2, 8) for _ in range(3)]
+    W = torch.stack([layout.flatten(m) for m in models])
+    outs = torch.func.vmap(lambda wi: torch.func.functional_call(glc, layout.unflatten(wi), (x, e)))(W)
+    for i, m in enumerate(models):
+        assert_close_across_paths(outs[i], m(x, e), steps=3, msg=str(i))
+
+
 def test_library_does_not_import_torch_geometric():
     code = ("import sys, glc_torchrl.models.g2o, glc_torchrl.models.graphs; "
             "assert 'torch_geometric' not in sys.modules; "

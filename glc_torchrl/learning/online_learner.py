@@ -152,7 +152,9 @@ class OnlineGLCLearner:
                              steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss),
                              rate_reduce=str(rate_reduce),
                              feedforward_steps=None if feedforward_steps is None else float(feedforward_steps))
-        gvm, glc = copy.deepcopy(gvm), copy.deepcopy(glc)
+        # skeletons: the learners' weights are ``self.weights``, given to them by functional_call
+        # (a G2O's parameters are not even that: it reads its segment, ``FlatLayout``)
+        gvm, glc = copy.deepcopy(gvm).requires_grad_(False), copy.deepcopy(glc).requires_grad_(False)
         self.gvm_loss = GVMLoss(gvm, t_s)
         self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error,
                                  **{k: v for k, v in self.settings.items() if k != "glc_error"})
@@ -300,7 +302,7 @@ class OnlineGLCLearner:
     # ------------------------------------------------------------------ the networks as modules
     def network(self, net: str, e: int = 0) -> nn.Module:
         """Learner e's ``net`` as a module of its own (a copy: changing it changes no learner)."""
-        return self.layout[net].load(copy.deepcopy(self._nets[net]), self.weights[net][e])
+        return self.layout[net].load(copy.deepcopy(self._nets[net]), self.weights[net][e]).requires_grad_(True)
 
     @property
     def gvm(self) -> GraphVehicleModel:

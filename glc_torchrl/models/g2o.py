@@ -65,6 +65,7 @@ __all__ = [
     "HeteroGraphSpec",
     "HeteroGATLayer",
     "G2O",
+    "FLAT_WEIGHTS",
     "flatten_nodes",
     "edge_key",
     "FusedG2OLayout",
@@ -78,6 +79,10 @@ EdgeType = tuple[str, str, str]
 #: logit added to the (destination, edge) pairs that are not incident: exp() of it is exactly 0
 #: in float32 and float64, and it cannot overflow float32 when a logit is added
 _MASKED_LOGIT = -1.0e30
+
+
+#: the buffer under which a G2O takes its parameters as one flat vector (``G2O.forward``)
+FLAT_WEIGHTS = "flat_weights"
 
 
 def edge_key(edge_type: EdgeType) -> str:
@@ -220,6 +225,10 @@ class G2O(nn.Module):
         self._fused = fz = FusedG2OLayout(self)
         self._fz_refs = [(self.get_submodule(n.rpartition(".")[0]), n.rpartition(".")[2]) for n in fz.param_names]
         self.register_buffer("_fz_pad", fz.pad_index.clone(), persistent=False)
+        #: the parameters as one vector [P] (``named_parameters`` order), where a caller has them so:
+        #: ``torch.func.functional_call`` may pass it under this name (``FlatLayout.unflatten`` does),
+        #: and the forward reads it instead of concatenating its parameters. Empty otherwise.
+        self.register_buffer(FLAT_WEIGHTS, torch.empty(0), persistent=False)
         for li, c in enumerate(fz.layers):
             for k in FusedConsts._fields:
                 v = getattr(c, k)
@@ -235,8 +244,10 @@ class G2O(nn.Module):
         R = math.prod(batch)
         X = fz.nodes({t: x[t].reshape(R, n, x[t].shape[-1]) for t, n, _ in fz.node_info}, 1, R)
         Eall = fz.edges(edge_attr, 1, R)
-        ts = [getattr(m, n) for m, n in self._fz_refs]
-        flat = torch.cat([t.reshape(-1) for t in ts] + [ts[0].new_zeros(1)])
+        ts = [getattr(self, FLAT_WEIGHTS)]
+        if ts[0].shape[-1] != fz.P:  # no flat vector given: the parameters themselves
+            ts = [getattr(m, n).reshape(-1) for m, n in self._fz_refs]
+        flat = torch.cat(ts + [ts[0].new_zeros(1)])  # the last entry: what the blocks read where no weight is
         blocks = fz.split(flat.index_select(0, self._fz_pad).unsqueeze(0))
         consts = [FusedConsts(*(getattr(self, f"_fz_{k}{li}") for k in FusedConsts._fields))
                   for li in range(len(fz.layers))]
