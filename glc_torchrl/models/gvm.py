@@ -35,6 +35,7 @@ from torch import Tensor, nn
 from glc_torchrl.models.bicycle import kinematic_bicycle_derivative
 from glc_torchrl.models.g2o import G2O, EdgeType, flatten_nodes
 from glc_torchrl.models.graphs import GVM_NODE_ORDER, GVM_SPEC
+from glc_torchrl.models.small_matmul import FusableLinear
 
 __all__ = ["GraphVehicleModel", "make_mlp", "BICYCLE_PARAM_KEYS"]
 
@@ -47,9 +48,9 @@ def make_mlp(in_dim: int, hidden: int, layers: int, out_dim: int, zero_last: boo
     mods: list[nn.Module] = []
     d = in_dim
     for _ in range(layers):
-        mods += [nn.Linear(d, hidden), nn.ReLU()]
+        mods += [FusableLinear(d, hidden), nn.ReLU()]
         d = hidden
-    last = nn.Linear(d, out_dim)
+    last = FusableLinear(d, out_dim)
     if zero_last:
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
