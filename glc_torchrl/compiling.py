@@ -276,7 +276,7 @@ class MaybeCompiled:
     def _path(self, sig: str) -> Path:
         # inductor's CPU kernels are specialised on the thread count (``cpp.dynamic_threads`` off)
         key = "\n".join([self.cache_key or "", self.name, source_digest(self._source_of), sig,
-                         f"threads={torch.get_num_threads()}", torch.__version__, platform.python_version(),
+                         f"threads={torch.get_num_threads()}", torch.version.__version__, platform.python_version(),
                          platform.machine(), torch.backends.cpu.get_cpu_capability(), repr(INDUCTOR_OPTIONS)])
         slug = "".join(c if c.isalnum() else "_" for c in self.name)
         return self._root / f"{slug}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.pt"
