@@ -80,9 +80,11 @@ def input_guards(entries) -> list[bool]:
             for e in entries]
 
 
-def _torch_compile(fn: Callable, **kwargs):
-    """``torch.compile`` as every function here is compiled: static shapes, input guards only, ``INDUCTOR_OPTIONS``."""
-    return torch.compile(fn, dynamic=False, options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS}, **kwargs)
+def _torch_compile(fn: Callable, options: dict[str, Any] | None = None, **kwargs):
+    """``torch.compile`` as every function here is compiled: static shapes, input guards only,
+    ``INDUCTOR_OPTIONS`` and the caller's ``options`` (inductor options, over them)."""
+    return torch.compile(fn, dynamic=False, options={"guard_filter_fn": input_guards, **INDUCTOR_OPTIONS, **(options or {})},
+                         **kwargs)
 
 
 def compiled_cache_dir() -> Path | None:
@@ -205,15 +207,17 @@ class MaybeCompiled:
     ``source_of`` (objects whose modules' source the graph depends on, besides this package): keep the
     compiled function on disk (module docstring; without a cache folder, torch.compile as above).
     ``fn`` must then be a bound method (its object is passed again to the loaded function).
+    ``options``: inductor options for this function, over ``INDUCTOR_OPTIONS`` (part of the key).
     ``loaded`` counts the compiled functions read from disk, ``compile_s`` is the first call's time
     (compiling or loading included).
     """
 
     def __init__(self, fn: Callable, eager: Callable, name: str, cache_key: str | None = None,
-                 source_of: Iterable[Any] = ()):
+                 source_of: Iterable[Any] = (), options: dict[str, Any] | None = None):
         self.fn, self.name = eager, name
         self._method = fn
-        self.compiled = _torch_compile(own_code(fn))
+        self.options = dict(options or {})
+        self.compiled = _torch_compile(own_code(fn), self.options)
         self.failed: BaseException | None = None
         self.compile_s: float | None = None
         self.cache_key = cache_key
@@ -277,7 +281,8 @@ class MaybeCompiled:
         # inductor's CPU kernels are specialised on the thread count (``cpp.dynamic_threads`` off)
         key = "\n".join([self.cache_key or "", self.name, source_digest(self._source_of), sig,
                          f"threads={torch.get_num_threads()}", torch.version.__version__, platform.python_version(),
-                         platform.machine(), torch.backends.cpu.get_cpu_capability(), repr(INDUCTOR_OPTIONS)])
+                         platform.machine(), torch.backends.cpu.get_cpu_capability(),
+                         repr({**INDUCTOR_OPTIONS, **self.options})])
         slug = "".join(c if c.isalnum() else "_" for c in self.name)
         return self._root / f"{slug}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.pt"
 
@@ -298,7 +303,7 @@ class MaybeCompiled:
                               f"{self.name} anew", RuntimeWarning, stacklevel=4)
         # the plain function with its object as the first input: the saved file then holds the
         # compiled graph and its guards, not a pickled copy of the object
-        fn = _torch_compile(self._method.__func__, fullgraph=True).aot_compile(((obj, *args), {}))
+        fn = _torch_compile(self._method.__func__, self.options, fullgraph=True).aot_compile(((obj, *args), {}))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")

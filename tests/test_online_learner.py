@@ -139,10 +139,11 @@ def test_batched_learners_equal_separate_runs(stadium_track, pretrained, variant
 def test_stacked_adam_is_torch_optims_adam_per_learner(compiled):
     """StackedAdam's rows step as E torch.optim.Adam optimisers would, a learner that skips keeping
     its weights, moments and step count; both forms of the step (eager: the active rows only;
-    compiled, as in the online step: every row, then the inactive put back; ~10 s to compile)."""
-    from glc_torchrl.learning.stacked_adam import adam_step_
+    compiled, as in the online step: every row, then the inactive put back, with the online step's
+    inductor options; ~10 s to compile)."""
+    from glc_torchrl.learning.stacked_adam import ADAM_GRAPH_OPTIONS, adam_step_
 
-    step = torch.compile(adam_step_, dynamic=False) if compiled else adam_step_
+    step = torch.compile(adam_step_, dynamic=False, options=ADAM_GRAPH_OPTIONS) if compiled else adam_step_
     torch.manual_seed(0)
     E, P = 3, 50
     w = torch.randn(E, P)
@@ -416,6 +417,21 @@ def test_compiled_functions_of_two_learners_never_share_graphs():
     assert cb(y).shape == (7,) and cb(y).dtype == torch.float64
     assert_close_across_paths(cb(y), 3.0 * torch.sin(y), steps=2)
     assert ca.failed is None and cb.failed is None
+
+
+def test_a_function_s_inductor_options_are_part_of_its_key_and_the_update_carries_adam_s(tmp_path, monkeypatch):
+    """Options over INDUCTOR_OPTIONS name another file (a graph compiled with other options is never
+    loaded for it); the learner's update is compiled with ADAM_GRAPH_OPTIONS, its policy without."""
+    from glc_torchrl.learning.stacked_adam import ADAM_GRAPH_OPTIONS
+
+    monkeypatch.setenv("GLC_COMPILE_CACHE", str(tmp_path))
+    a = _Scaled(2.0)
+    plain = MaybeCompiled(a.f, a.f, "toy", cache_key="k=2")
+    tuned = MaybeCompiled(a.f, a.f, "toy", cache_key="k=2", options=ADAM_GRAPH_OPTIONS)
+    assert plain._path("sig") != tuned._path("sig")
+    assert tuned._path("sig") == MaybeCompiled(a.f, a.f, "toy", cache_key="k=2", options=dict(ADAM_GRAPH_OPTIONS))._path("sig")
+    learner = OnlineGLCLearner(GraphVehicleModel(), GraphLateralController(), 0.1, compile=True)
+    assert learner.compiled["update"].options == ADAM_GRAPH_OPTIONS and learner.compiled["steer"].options == {}
 
 
 @pytest.mark.slow  # four small compiles, ~40 s

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from glc_torchrl.compiling import MaybeCompiled, compiler_available
-from glc_torchrl.learning.stacked_adam import ROW_STATE, StackedAdam, adam_step_
+from glc_torchrl.learning.stacked_adam import ADAM_GRAPH_OPTIONS, ROW_STATE, StackedAdam, adam_step_
 from glc_torchrl.learning.stacked_weights import FlatLayout
 from glc_torchrl.models.glc import GraphLateralController
 from glc_torchrl.models.gvm import GraphVehicleModel
@@ -233,7 +233,7 @@ class OnlineGLCLearner:
         self.compiled = {"steer": MaybeCompiled(self._steer_all, self._steer_all, "GLC policy forward",
                                                 cache_key=key, source_of=source_of),
                          "update": MaybeCompiled(self._online_step_in_graph, self._online_step, "online update",
-                                                 cache_key=key, source_of=source_of)}
+                                                 cache_key=key, source_of=source_of, options=ADAM_GRAPH_OPTIONS)}
         self._fns = dict(self.compiled)
 
     # ------------------------------------------------------------------ the public steps

@@ -26,10 +26,16 @@ import torch
 from torch import Tensor
 from torch.optim.adam import adam
 
-__all__ = ["StackedAdam", "adam_step_", "BETAS", "EPS", "ROW_STATE"]
+__all__ = ["StackedAdam", "adam_step_", "BETAS", "EPS", "ROW_STATE", "ADAM_GRAPH_OPTIONS"]
 
 #: torch.optim.Adam's defaults
 BETAS, EPS = (0.9, 0.999), 1e-8
+#: inductor options for a compiled graph that runs ``adam_step_``: realize a pointwise value once it
+#: has more than 8 ops (inductor's CPU default: 50). Adam's per-row bias correction (``1 - beta **
+#: step``, the step size, their square root: [E, 1]) is otherwise computed again inside the [E, P]
+#: update loop, two ``powf`` calls per 8 weights: a toy Adam of [64, 20000] took 6.2 ms a step,
+#: 0.92 ms with this (docs/design_record.md)
+ADAM_GRAPH_OPTIONS = {"realize_opcount_threshold": 8}
 #: the per-learner state a step reads and writes (``StackedAdam.state`` also holds ``lr``)
 ROW_STATE = ("exp_avg", "exp_avg_sq", "step")
 
