@@ -30,7 +30,8 @@ class FusableLinear(nn.Linear):
     ``SMALL_MATMUL_MACS`` multiply-adds, ``(x[..., :, None] * W^T).sum(-2) + b``; else ``F.linear``."""
 
     def forward(self, x: Tensor) -> Tensor:
-        if math.prod(x.shape) * self.out_features <= SMALL_MATMUL_MACS and torch.compiler.is_compiling():
+        # eagerly (the common call) the compiling check alone decides, before any shape arithmetic
+        if torch.compiler.is_compiling() and math.prod(x.shape) * self.out_features <= SMALL_MATMUL_MACS:
             y = (x.unsqueeze(-1) * self.weight.t()).sum(-2)
             return y if self.bias is None else y + self.bias
         return F.linear(x, self.weight, self.bias)
