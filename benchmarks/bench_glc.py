@@ -16,7 +16,8 @@ median and p90 over ``--steps`` steps after a warm-up, of ``OnlineGLCLearner`` +
   a second process loads them; that first step's time is printed below the table.
 
 "inference" is the policy call, "update" the learner's ``update`` (both networks' gradients and
-Adam steps, one compiled graph; reading the batch included), "online step" the wall time of
+Adam steps, one compiled graph; reading the batch included; the batch is one frame of the rows,
+``[B]``, as launch/run.py's ``OneFrameDriver`` gives it to the learners), "online step" the wall time of
 inference + update. The yardstick: one plain eager training step (forward, backward, Adam) of a 48-64-64-4 MLP
 at batch 1, timed in the same run. Throughput: one online step of B learners on B env rows in one
 process (``OnlineGLCLearner(num_learners=B)``, compiled where ``--compiled-throughput``) against B
@@ -105,7 +106,7 @@ def step_times(learner: OnlineGLCLearner, ro, warmup: int, steps: int) -> dict[s
     out = {k: [] for k in ("inference", "update", "total")}
     for i in range(warmup + steps):
         k = i % T
-        obs, tr = _obs(ro, k).clone(), ro[:, k:k + 1]
+        obs, tr = _obs(ro, k).clone(), ro[:, k]
         t0 = time.perf_counter()
         pol(obs)
         t1 = time.perf_counter()
@@ -146,7 +147,7 @@ def throughput(variant: str, ro, warmup: int, steps: int, seq_steps: int, compil
     times = []
     for i in range(1 + seq_steps if seq_steps > 0 else 0):
         k = i % T
-        obs, tr = _obs(ro, k).clone(), ro[:, k:k + 1]
+        obs, tr = _obs(ro, k).clone(), ro[:, k]
         t0 = time.perf_counter()
         for e in range(B):
             pols[e](obs[e:e + 1])

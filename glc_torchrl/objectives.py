@@ -64,7 +64,7 @@ from glc_torchrl.models.graphs import (DESIRED_MODES, desired_from_td, gvm_input
 from glc_torchrl.models.gvm import BICYCLE_PARAM_KEYS, GraphVehicleModel
 from glc_torchrl.reference import interpolate_window
 
-__all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "smooth_l1", "state_from_td"]
+__all__ = ["GVMLoss", "GLCLoss", "GLC_ERRORS", "read_rows", "group_rows", "rows_per_group", "smooth_l1", "state_from_td"]
 
 #: e_c readings (``GLCLoss(error=...)``)
 GLC_ERRORS = ("xy", "lateral")
@@ -78,39 +78,60 @@ NEXT_KEYS = ("pose", "speed_m_s")
 PARAM_KEYS = tuple(BICYCLE_PARAM_KEYS) + ("track_front_m", "track_rear_m")
 
 
-def read_rows(td: TensorDictBase, groups: int = 1, *, transitions: bool = True) -> dict[str, Any]:
+def read_rows(td: TensorDictBase, *, transitions: bool = True) -> dict[str, Any]:
     """The entries the losses (``transitions=True``) or the GLC policy (False) read, as a nested
-    dict of plain tensors ``[groups, N, ...]`` (``N`` = the batch's rows / ``groups``; the batch is
-    flattened row-major, so with ``groups`` = its first dimension group g is ``td[g]``). Adds
-    ``"mask"`` [groups, N] bool: ``("collector", "mask")`` when present, else all True."""
+    dict of plain tensors ``[n, ...]`` (``n`` = the batch's rows, flattened row-major; a one-dimensional
+    batch's own tensors). Adds ``"mask"`` [n] bool: ``("collector", "mask")`` when present, else all
+    True. ``group_rows`` splits them among learners.
+
+    Each level is read in one pass (``items``), and a [B] batch's tensors are not reshaped: at batch 1
+    a ``get`` and a ``reshape`` per entry cost about 0.1 ms for the 25 entries, more than the online
+    step's whole compiled policy forward, where the grouping is a free view inside the graph."""
     nb = td.batch_dims
     n = td.batch_size.numel()
+
+    def level(entries, keys):
+        if nb == 1:
+            return {k: entries[k] for k in keys}
+        return {k: entries[k].reshape(n, *entries[k].shape[nb:]) for k in keys}
+
+    root = dict(td.items())
+    keys = OBSERVATION_KEYS + ACTION_KEYS if transitions else OBSERVATION_KEYS
+    rows: dict[str, Any] = level(root, keys)
+    rows["params"] = level(dict(root["params"].items()), PARAM_KEYS)
+    if transitions:
+        rows["next"] = level(dict(root["next"].items()), NEXT_KEYS)
+    mask = td.get(("collector", "mask"), None) if "collector" in root else None
+    rows["mask"] = (torch.ones(n, dtype=torch.bool, device=td.device) if mask is None
+                    else mask.reshape(n).bool())
+    return rows
+
+
+def rows_per_group(rows: Mapping, groups: int) -> int:
+    """How many of ``read_rows``' rows each of ``groups`` learners gets (ValueError if they do not split)."""
+    n = rows["mask"].shape[0]
     if n % groups:
         raise ValueError(f"a batch of {n} rows does not split into {groups} learners")
-    shape = (groups, n // groups)
+    return n // groups
 
-    def get(src, key):
-        t = src.get(key)
-        return t.reshape(*shape, *t.shape[nb:])
 
-    keys = OBSERVATION_KEYS + ACTION_KEYS if transitions else OBSERVATION_KEYS
-    rows: dict[str, Any] = {k: get(td, k) for k in keys}
-    params = td.get("params")
-    rows["params"] = {k: get(params, k) for k in PARAM_KEYS}
-    if transitions:
-        nxt = td.get("next")
-        rows["next"] = {k: get(nxt, k) for k in NEXT_KEYS}
-    mask = td.get(("collector", "mask"), None)
-    rows["mask"] = (torch.ones(shape, dtype=torch.bool, device=td.device) if mask is None
-                    else mask.reshape(shape).bool())
-    return rows
+def group_rows(rows: Mapping, groups: int) -> dict[str, Any]:
+    """``read_rows``' rows ``[n, ...]`` as ``[groups, n / groups, ...]``: group g is rows g n / groups
+    to (g + 1) n / groups - 1 (with ``groups`` = a batch's first dimension, ``td[g]``)."""
+    per_group = rows_per_group(rows, groups)
+
+    def split(x):
+        if isinstance(x, Mapping):
+            return {k: split(v) for k, v in x.items()}
+        return x.reshape(groups, per_group, *x.shape[1:])
+
+    return split(rows)
 
 
 def _as_rows(x) -> tuple[dict, bool]:
     """(rows [N, ...], came from a TensorDict)."""
     if isinstance(x, TensorDictBase):
-        return {k: v[0] if isinstance(v, Tensor) else {kk: vv[0] for kk, vv in v.items()}
-                for k, v in read_rows(x, 1).items()}, True
+        return read_rows(x), True
     return x, False
 
 

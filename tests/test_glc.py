@@ -512,8 +512,7 @@ def test_observation_on_window_reproduces_the_envs_observation(stadium_track):
     from glc_torchrl.objectives import read_rows, state_from_td
 
     ro = _stream(stadium_track, 200, batch=2)  # from s = 20 m: the straight, then the first half circle
-    rows = {k: v[0] if isinstance(v, torch.Tensor) else {kk: vv[0] for kk, vv in v.items()}
-            for k, v in read_rows(ro.reshape(-1), 1, transitions=False).items()}
+    rows = read_rows(ro.reshape(-1), transitions=False)
     assert (rows["ref_window"][:, 0, 4].abs() > 0.02).sum() > 100  # many states in the turn (kappa 1/40 m)
     obs = observation_on_window(rows, state_from_td(rows), rows["prev_steer_cmd_rad"])
     # m / rad: the window's second-order rounding is O(kappa^2 a^3) (here about 1e-3 m); the wheels

@@ -37,7 +37,7 @@ from glc_torchrl.learning.stacked_adam import ADAM_GRAPH_OPTIONS, ROW_STATE, Sta
 from glc_torchrl.learning.stacked_weights import FlatLayout
 from glc_torchrl.models.glc import GraphLateralController
 from glc_torchrl.models.gvm import GraphVehicleModel
-from glc_torchrl.objectives import GLCLoss, GVMLoss, read_rows
+from glc_torchrl.objectives import GLCLoss, GVMLoss, group_rows, read_rows, rows_per_group
 
 __all__ = ["OnlineGLCLearner", "NETS", "CHECKPOINT_FORMAT", "compiler_available"]
 
@@ -171,6 +171,7 @@ class OnlineGLCLearner:
             raise ValueError(f"gvm_epsilon: need 1 or {self.E} values, got {eps.numel()}")
         self.gvm_epsilon = eps.expand(self.E).clone()
         self.train_gvm, self.train_glc = bool(train_gvm), bool(train_glc)
+        self._trained: tuple[tuple[bool, bool] | None, Tensor | None] = (None, None)  # update's [2] bool of them
         self.num_updates = 0
         self.num_gvm_steps = torch.zeros(self.E, dtype=torch.int64)
         self.compile(bool(compile))
@@ -201,7 +202,9 @@ class OnlineGLCLearner:
         its gated Adam step, GLC gradient through the updated GVM, its Adam step. ``trained`` [2]
         bool: (train_gvm, train_glc). Returns each network's loss terms (``gvm``, ``glc``) and which
         learners stepped (``gvm_updated``, ``glc_updated`` [E]). Compiled as one graph
-        (``in_graph``): gradients, gates and both Adam steps (``adam_step_``) in one call."""
+        (``in_graph``): the rows' grouping, gradients, gates and both Adam steps (``adam_step_``) in
+        one call. ``rows``: ``read_rows``' [n, ...]."""
+        rows = group_rows(rows, self.E)
         g_m, out_m = self._gvm_grads(w_gvm, rows, in_graph)
         stepped_m = (out_m["num_valid"] > 0) & (out_m["position_rmse_m"].double() > gvm_epsilon) & trained[0]
         adam_step_(w_gvm, g_m, adam_gvm, stepped_m)
@@ -214,6 +217,9 @@ class OnlineGLCLearner:
         return self._online_step(*args, in_graph=True)
 
     def _steer_all(self, w_glc: Tensor, rows: Mapping) -> Tensor:
+        """delta [E, N] of the observation rows ``rows`` (``read_rows``' [n, ...], n = E N)."""
+        rows = group_rows(rows, self.E)
+
         def one(w, r):
             return functional_call(self._steer_module, self._named("glc", w), (r,))
 
@@ -239,15 +245,21 @@ class OnlineGLCLearner:
     # ------------------------------------------------------------------ the public steps
     def steer(self, td: TensorDictBase) -> Tensor:
         """delta (float32, rad) of every row of an observation batch, shaped as the batch; no gradient."""
-        rows = read_rows(td, self.E, transitions=False)
+        rows = self._checked(read_rows(td, transitions=False))
         with torch.no_grad():
             delta = self._fns["steer"](self.weights["glc"], rows)
         return delta.reshape(td.batch_size)
 
+    def _checked(self, rows: dict) -> dict:
+        rows_per_group(rows, self.E)  # here, not in the compiled step: a graph would fail to trace and fall back
+        return rows
+
     def _rows(self, batch: TensorDictBase, row_mask: Tensor | None) -> dict:
-        rows = read_rows(batch, self.E)
+        """``read_rows`` of a transition batch ([n, ...]); ``row_mask`` [E] leaves learners out."""
+        rows = self._checked(read_rows(batch))
         if row_mask is not None:
-            rows["mask"] = rows["mask"] & row_mask.reshape(self.E, 1).to(torch.bool)
+            rows["mask"] = rows["mask"] & row_mask.reshape(self.E).to(torch.bool).repeat_interleave(
+                rows_per_group(rows, self.E))
         return rows
 
     def update(self, batch: TensorDictBase, row_mask: Tensor | None = None) -> dict[str, Any]:
@@ -260,12 +272,15 @@ class OnlineGLCLearner:
         """
         t0 = time.perf_counter()
         rows = self._rows(batch, row_mask)
-        trained = torch.tensor([self.train_gvm, self.train_glc])
+        flags = (self.train_gvm, self.train_glc)
+        if self._trained[0] != flags:  # a tensor made once per setting: at batch 1 each op is microseconds
+            self._trained = (flags, torch.tensor(flags))
+        trained = self._trained[1]
         step = self._fns["update"](self.weights["gvm"], self.weights["glc"], self.optimizers["gvm"].state,
                                    self.optimizers["glc"].state, rows, self.gvm_epsilon, trained)
         out_m, out_c, stepped_m, stepped_c = step["gvm"], step["glc"], step["gvm_updated"], step["glc_updated"]
         self.num_updates += 1
-        self.num_gvm_steps += stepped_m.to(torch.int64)
+        self.num_gvm_steps.add_(stepped_m)
         return {"loss_gvm": out_m["loss_gvm"].detach(), "loss_glc": out_c["loss_glc"].detach(),
                 "gvm_position_rmse_m": out_m["position_rmse_m"], "prior_position_rmse_m": out_m["prior_position_rmse_m"],
                 "glc_position_error_m": out_c["position_error_m"], "gvm_updated": stepped_m, "glc_updated": stepped_c,
@@ -274,7 +289,7 @@ class OnlineGLCLearner:
 
     def train_step(self, net: str, batch: TensorDictBase) -> dict[str, Tensor]:
         """One Adam step of ``net`` ("gvm" or "glc") on ``batch`` (eager; pre-training's minibatches)."""
-        rows = self._rows(batch, None)
+        rows = group_rows(self._rows(batch, None), self.E)
         if net == "gvm":
             g, out = self._gvm_grads(self.weights["gvm"], rows)
         elif net == "glc":
@@ -286,7 +301,7 @@ class OnlineGLCLearner:
 
     def evaluate(self, net: str, batch: TensorDictBase) -> dict[str, Tensor]:
         """The loss terms of ``net`` on ``batch`` per learner ([E] each), without a step or gradient."""
-        rows = self._rows(batch, None)
+        rows = group_rows(self._rows(batch, None), self.E)
         with torch.no_grad():
             if net == "gvm":
                 return over_learners(lambda w, r: self._gvm_terms(w, r)[1], self.E)(self.weights["gvm"], rows)
