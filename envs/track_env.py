@@ -308,17 +308,19 @@ class TrackEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, td: TensorDictBase) -> TensorDictBase:
-        params = td.get("params", None)
+        # the root's entries in one pass (a dict of them costs about what two gets do)
+        root = dict(td.items())
+        params = root.get("params")
         if params is None:
             raise KeyError("TrackEnv.step: the TensorDict has no 'params' (a state key the step reads but does "
                            "not write into 'next'); step the root that torchrl.envs.utils.step_mdp makes of the "
                            "last step, not td['next']")
-        state = td.get("plant_state")
-        step_count = td.get("step_count")
+        state = root["plant_state"]
+        step_count = root["step_count"]
         # one [B, 3] command: [B] entries from a policy may be views of any stride, a new stride recompiles
-        command = torch.stack([td.get("steer_cmd_rad"), td.get("throttle"), td.get("brake")], dim=-1)
+        command = torch.stack([root["steer_cmd_rad"], root["throttle"], root["brake"]], dim=-1)
         kind_p = {c.kind: dict(self._kind_params(params, c.kind).items()) for c in self.perturbations}
-        memory = self._memory_dicts(td.get("perturb_memory", None))
+        memory = self._memory_dicts(root.get("perturb_memory"))
         # the dynamics channel: the plant's parameters at the step's time and at the observation's
         plant_params = obs_params = params
         if self._dynamics_kinds:
@@ -326,8 +328,8 @@ class TrackEnv(EnvBase):
             obs_params = self._observed_params(params, step_count + 1)
         body = self._body(params)
         prev_s = true_values(td).get("frenet_s_m")
-        progress_prev = td.get("progress_s_m")
-        t_prev = td.get("t_s")
+        progress_prev = root["progress_s_m"]
+        t_prev = root["t_s"]
         if self._fused is not None:
             plant_inputs = self._plant_inputs(plant_params)
             obs_inputs = plant_inputs if obs_params is plant_params else self._plant_inputs(obs_params)
