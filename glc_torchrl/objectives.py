@@ -91,16 +91,25 @@ def read_rows(td: TensorDictBase, *, transitions: bool = True) -> dict[str, Any]
     n = td.batch_size.numel()
 
     def level(entries, keys):
-        if nb == 1:
-            return {k: entries[k] for k in keys}
-        return {k: entries[k].reshape(n, *entries[k].shape[nb:]) for k in keys}
+        try:
+            if nb == 1:
+                return {k: entries[k] for k in keys}
+            return {k: entries[k].reshape(n, *entries[k].shape[nb:]) for k in keys}
+        except KeyError:
+            missing = [k for k in keys if k not in entries]
+            raise KeyError(f"read_rows: the batch lacks {missing} (it has {sorted(entries)})") from None
+
+    def sub(name):
+        if name not in root:
+            raise KeyError(f"read_rows: the batch has no {name!r} entries (it has {sorted(root)})")
+        return dict(root[name].items())
 
     root = dict(td.items())
     keys = OBSERVATION_KEYS + ACTION_KEYS if transitions else OBSERVATION_KEYS
     rows: dict[str, Any] = level(root, keys)
-    rows["params"] = level(dict(root["params"].items()), PARAM_KEYS)
+    rows["params"] = level(sub("params"), PARAM_KEYS)
     if transitions:
-        rows["next"] = level(dict(root["next"].items()), NEXT_KEYS)
+        rows["next"] = level(sub("next"), NEXT_KEYS)
     mask = td.get(("collector", "mask"), None) if "collector" in root else None
     rows["mask"] = (torch.ones(n, dtype=torch.bool, device=td.device) if mask is None
                     else mask.reshape(n).bool())

@@ -504,6 +504,32 @@ def test_checkpoint_path_follows_the_resolved_variant(monkeypatch, tracks_dir):
         glc_checkpoint_path(cfg, nominal, "dynamic", 0.1, "tesla_model3")
 
 
+def test_read_rows_passes_a_frame_through_and_group_rows_splits_it(stadium_track):
+    """``read_rows`` of a [B] frame hands on the frame's own tensors (no copy, no view), of a
+    [B, T] batch the rows flattened row-major; ``group_rows`` gives group g the batch's row g; a
+    missing entry or a batch that does not split is refused by name."""
+    from glc_torchrl.objectives import group_rows, read_rows
+
+    ro = _stream(stadium_track, 6, batch=2)  # [2, 6]
+    frame = ro[:, 3]
+    rows = read_rows(frame)
+    assert rows["pose"] is frame.get("pose") and rows["next"]["speed_m_s"] is frame.get(("next", "speed_m_s"))
+    assert rows["params"]["wheelbase_m"] is frame.get(("params", "wheelbase_m"))
+    assert rows["mask"].shape == (2,) and bool(rows["mask"].all())
+    flat = read_rows(ro)
+    assert flat["pose"].shape == (12, 3) and flat["ref_window"].shape[0] == 12
+    grouped = group_rows(flat, 2)
+    for k in ("pose", "desired", "steer_cmd_rad"):
+        assert torch.equal(grouped[k][1], ro[1].get(k))  # the same entries, regrouped
+    assert torch.equal(grouped["next"]["pose"][0], ro[0].get(("next", "pose")))
+    with pytest.raises(ValueError, match="12 rows does not split into 5 learners"):
+        group_rows(flat, 5)
+    with pytest.raises(KeyError, match="lacks \\['desired'\\]"):
+        read_rows(frame.exclude("desired"))
+    with pytest.raises(KeyError, match="no 'next' entries"):
+        read_rows(frame.exclude("next"))
+
+
 def test_observation_on_window_reproduces_the_envs_observation(stadium_track):
     """A predicted state's observation (``observation_on_window``: the CW and the wheels projected on
     the reference window) equals the env's own (a search of the whole track) at the states the env
