@@ -171,7 +171,6 @@ class OnlineGLCLearner:
             raise ValueError(f"gvm_epsilon: need 1 or {self.E} values, got {eps.numel()}")
         self.gvm_epsilon = eps.expand(self.E).clone()
         self.train_gvm, self.train_glc = bool(train_gvm), bool(train_glc)
-        self._trained: tuple[tuple[bool, bool] | None, Tensor | None] = (None, None)  # update's [2] bool of them
         self.num_updates = 0
         self.num_gvm_steps = torch.zeros(self.E, dtype=torch.int64)
         self.compile(bool(compile))
@@ -245,21 +244,18 @@ class OnlineGLCLearner:
     # ------------------------------------------------------------------ the public steps
     def steer(self, td: TensorDictBase) -> Tensor:
         """delta (float32, rad) of every row of an observation batch, shaped as the batch; no gradient."""
-        rows = self._checked(read_rows(td, transitions=False))
+        rows = read_rows(td, transitions=False)
+        rows_per_group(rows, self.E)  # here, not in the compiled graph: a shape that fails to trace falls back
         with torch.no_grad():
             delta = self._fns["steer"](self.weights["glc"], rows)
         return delta.reshape(td.batch_size)
 
-    def _checked(self, rows: dict) -> dict:
-        rows_per_group(rows, self.E)  # here, not in the compiled step: a graph would fail to trace and fall back
-        return rows
-
     def _rows(self, batch: TensorDictBase, row_mask: Tensor | None) -> dict:
         """``read_rows`` of a transition batch ([n, ...]); ``row_mask`` [E] leaves learners out."""
-        rows = self._checked(read_rows(batch))
+        rows = read_rows(batch)
+        per_learner = rows_per_group(rows, self.E)  # as in ``steer``: before any compiled graph
         if row_mask is not None:
-            rows["mask"] = rows["mask"] & row_mask.reshape(self.E).to(torch.bool).repeat_interleave(
-                rows_per_group(rows, self.E))
+            rows["mask"] = rows["mask"] & row_mask.reshape(self.E).to(torch.bool).repeat_interleave(per_learner)
         return rows
 
     def update(self, batch: TensorDictBase, row_mask: Tensor | None = None) -> dict[str, Any]:
@@ -272,10 +268,7 @@ class OnlineGLCLearner:
         """
         t0 = time.perf_counter()
         rows = self._rows(batch, row_mask)
-        flags = (self.train_gvm, self.train_glc)
-        if self._trained[0] != flags:  # a tensor made once per setting: at batch 1 each op is microseconds
-            self._trained = (flags, torch.tensor(flags))
-        trained = self._trained[1]
+        trained = torch.tensor([self.train_gvm, self.train_glc])
         step = self._fns["update"](self.weights["gvm"], self.weights["glc"], self.optimizers["gvm"].state,
                                    self.optimizers["glc"].state, rows, self.gvm_epsilon, trained)
         out_m, out_c, stepped_m, stepped_c = step["gvm"], step["glc"], step["gvm_updated"], step["glc_updated"]
