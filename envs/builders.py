@@ -163,7 +163,7 @@ GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
 #: the controller.* fields a GLC variant presets (null = the variant's value)
 VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame",
                   "steer_rate_limit_rad_s", "horizon_loss", "rate_reduce", "feedforward",
-                  "feedforward_steps")
+                  "feedforward_steps", "steer_filter_s")
 
 
 def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
@@ -261,7 +261,8 @@ def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: f
               lookahead_steps=float(v["lookahead_steps"]), rate_weight=float(v["rate_weight"]),
               horizon_steps=int(v["horizon_steps"]), steer_rate_limit_rad_s=float(v["steer_rate_limit_rad_s"]),
               horizon_loss=str(v["horizon_loss"]), rate_reduce=str(v["rate_reduce"]),
-              feedforward_steps=None if v["feedforward"] == "none" else float(v["feedforward_steps"]))
+              feedforward_steps=None if v["feedforward"] == "none" else float(v["feedforward_steps"]),
+              steer_filter_s=float(v["steer_filter_s"]))
     compile_step = compiler_available() if cfg.compile is None else bool(cfg.compile)
 
     def fresh(seed: int) -> OnlineGLCLearner:  # the initial networks of controller.seed = seed

@@ -169,7 +169,7 @@ class GLCConfig(ControllerConfig):
     lookahead_steps: Optional[float] = in_range(None, "[0, 100]")  # lookahead = lookahead_steps * v * t_s (desired=lookahead)
     rate_weight: Optional[float] = in_range(None, "[0, 1e6]")  # weight of the steering-rate term in the GLC loss (1/(rad/s)^2)
     horizon_steps: Optional[int] = in_range(None, "[1, 100]")  # H: the GLC loss is taken after an H-step GVM rollout (paper: 1)
-    # the GLC's command moves at most this fast (rad/s; smooth saturation, models/glc.py); 0 = off (paper)
+    # the GLC's command moves at most this fast (rad/s; a hard limit, straight-through gradient, models/glc.py); 0 = off (paper)
     steer_rate_limit_rad_s: Optional[float] = in_range(None, "[0, 100]")
     # end: the error after the H-step rollout | every_step: at each of its H steps | closed_loop: at each
     # step of a rollout that evaluates the GLC again at each predicted state
@@ -180,6 +180,8 @@ class GLCConfig(ControllerConfig):
     # curvature feedforward_steps steps of v*t_s ahead of the car (models/glc.py)
     feedforward: Optional[str] = None
     feedforward_steps: Optional[float] = in_range(None, "[0, 100]")
+    # time constant (s) of a first-order low-pass on the GLC's command (models/glc.py); 0 = off (paper)
+    steer_filter_s: Optional[float] = in_range(None, "[0, 10]")
     hidden_dim: int = in_range(32, "[1, 4096]")
     heads: int = in_range(2, "[1, 64]")
     num_layers: int = in_range(2, "[1, 64]")

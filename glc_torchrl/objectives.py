@@ -263,7 +263,7 @@ class GLCLoss(LossModule):
     def __init__(self, glc, gvm: GraphVehicleModel, t_s: float = 0.1, beta: float = 1.0, error: str = "xy",
                  desired: str = "algorithm1", lookahead_steps: float = 1.0, rate_weight: float = 0.0,
                  horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0, horizon_loss: str = "end",
-                 rate_reduce: str = "mean", feedforward_steps: float | None = None):
+                 rate_reduce: str = "mean", feedforward_steps: float | None = None, steer_filter_s: float = 0.0):
         super().__init__()
         if error not in GLC_ERRORS:
             raise ValueError(f"GLCLoss: error must be one of {GLC_ERRORS}, got {error!r}")
@@ -294,6 +294,9 @@ class GLCLoss(LossModule):
         if feedforward_steps is not None and not (math.isfinite(feedforward_steps) and feedforward_steps >= 0.0):
             raise ValueError(f"GLCLoss: feedforward_steps must be None (off) or finite and >= 0, got {feedforward_steps!r}")
         self.feedforward_steps = None if feedforward_steps is None else float(feedforward_steps)
+        if not (math.isfinite(steer_filter_s) and steer_filter_s >= 0.0):
+            raise ValueError(f"GLCLoss: steer_filter_s must be finite and >= 0 (0 = off), got {steer_filter_s!r}")
+        self.steer_filter_s = float(steer_filter_s)
         self.glc = glc
         self.gvm = gvm
         self.t_s = float(t_s)
@@ -335,7 +338,7 @@ class GLCLoss(LossModule):
             if j + 1 < self.horizon_steps:
                 prev = delta
                 delta = self.glc.command(obs, self.t_s, self.desired, self.lookahead_steps,
-                                         self.steer_rate_limit_rad_s, self.feedforward_steps)[0]
+                                         self.steer_rate_limit_rad_s, self.feedforward_steps, self.steer_filter_s)[0]
         return errs, rates
 
     def forward(self, tensordict):
@@ -350,7 +353,7 @@ class GLCLoss(LossModule):
         _, throttle, brake = _actions(rows)
         w, n = ok.to(X.dtype), ok.sum()
         delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps,
-                                            self.steer_rate_limit_rad_s, self.feedforward_steps)
+                                            self.steer_rate_limit_rad_s, self.feedforward_steps, self.steer_filter_s)
         delta = delta32.to(X.dtype)
         wf = w.float()
         if self.horizon_loss == "closed_loop":

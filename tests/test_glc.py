@@ -17,7 +17,7 @@ from glc_torchrl.controllers.glc import (
     make_glc_policy,
 )
 from glc_torchrl.models.glc import rate_limited
-from glc_torchrl.models.graphs import glc_inputs_from_td
+from glc_torchrl.models.graphs import desired_from_td, glc_inputs_from_td
 from glc_torchrl.models.gvm import GraphVehicleModel
 from glc_torchrl.objectives import GLCLoss
 from glc_torchrl.reference import build_reference
@@ -295,6 +295,44 @@ def test_rate_limited_glc_command_moves_at_most_the_limit_per_step(stadium_track
         GLCLoss(glc, gvm, 0.1, steer_rate_limit_rad_s=-1.0)
 
 
+def test_low_pass_glc_command_moves_a_fixed_fraction_toward_the_network_and_keeps_its_gradient(stadium_track):
+    """``steer_filter_s`` tau: the command is prev + a (u - prev), a = t_s / (tau + t_s), u the
+    command without the filter; its gradient is a times u's (linear: it neither vanishes nor is
+    replaced), and the closed-loop rollout filters each of its commands from the one before."""
+    ro = _stream(stadium_track, 20, batch=2).reshape(-1)
+    ro["prev_steer_cmd_rad"] = torch.linspace(-0.5, 0.5, ro.shape[0], dtype=torch.float64)
+    gvm, glc = _nets(out_init_scale=50.0)  # a saturating net: its raw commands jump far
+    prev = ro["prev_steer_cmd_rad"].float()
+    free, _ = glc.command(ro, 0.1, "lookahead", 3.0)
+    filtered, _ = glc.command(ro, 0.1, "lookahead", 3.0, steer_filter_s=0.3)
+    torch.testing.assert_close(filtered, prev + 0.25 * (free - prev))  # a = 0.1 / (0.3 + 0.1)
+    assert (filtered - prev).abs().max() <= 0.25 * (free - prev).abs().max() + 1e-6
+    gvm, glc = _nets()  # unsaturated: d delta / d w = 2 a inside the clamp
+    ro = _stream(stadium_track, 20, batch=2).reshape(-1)
+    w = glc.raw(*glc_inputs_from_td(ro, 0.1, spec=glc.spec, dtype=torch.float32,
+                                      desired=desired_from_td(ro, "lookahead", 0.1, 3.0)))
+    assert (2 * w).abs().max() < 1.0
+    for p_ in glc.parameters():
+        p_.grad = None
+    glc.command(ro, 0.1, "lookahead", 3.0, steer_filter_s=0.3)[0].sum().backward()
+    g_filtered = [p_.grad.clone() for p_ in glc.parameters()]
+    for p_ in glc.parameters():
+        p_.grad = None
+    glc.command(ro, 0.1, "lookahead", 3.0)[0].sum().backward()
+    for a, b in zip(g_filtered, (p_.grad for p_ in glc.parameters())):
+        torch.testing.assert_close(a, 0.25 * b)
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=3, horizon_steps=3)
+    for horizon_loss in ("end", "closed_loop"):
+        glc.zero_grad()
+        loss = GLCLoss(glc, gvm, 0.1, steer_filter_s=0.3, horizon_loss=horizon_loss, **kw)(ro)["loss_glc"]
+        loss.backward()  # the rollout sees the filtered command; the gradient reaches the network
+        assert any(p_.grad is not None and p_.grad.abs().sum() > 0 for p_ in glc.parameters())
+        unfiltered = GLCLoss(glc, gvm, 0.1, horizon_loss=horizon_loss, **kw)(ro)["loss_glc"]
+        assert float(loss.detach()) != float(unfiltered.detach())
+    with pytest.raises(ValueError, match="steer_filter_s"):
+        GLCLoss(glc, gvm, 0.1, steer_filter_s=-0.1)
+
+
 def test_curvature_feedforward_adds_the_kinematic_steer_of_the_curvature_ahead(stadium_track):
     """``feedforward_steps`` n: the command is 2 w + atan(l kappa(s + n v t_s)); with the network's
     output zeroed, the command is the kinematic steer of the track's curvature n steps ahead (the
@@ -375,7 +413,8 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
     p = glc_checkpoint_path(cfg.controller, nominal, "dynamic", 0.1, "tesla_model3")
     assert p.parent == tmp_path / "cache" / "checkpoints" and "improved_tesla_model3_dynamic" in p.name
     for change in (["controller.variant=paper"], ["controller.rate_weight=0.5"], ["controller.pretrain_steps=81"],
-                   ["controller.steer_rate_limit_rad_s=0.2"], ["controller.feedforward=curvature"]):
+                   ["controller.steer_rate_limit_rad_s=0.2"], ["controller.feedforward=curvature"],
+                   ["controller.steer_filter_s=0.2"]):
         assert glc_checkpoint_path(_glc_cfg(change).controller, nominal, "dynamic", 0.1, "tesla_model3") != p
     assert glc_checkpoint_path(_glc_cfg(["controller.lr_glc=1e-3"]).controller, nominal, "dynamic", 0.1,
                                "tesla_model3") == p  # online-only settings share the checkpoint
@@ -384,6 +423,8 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
                                0.1, "tesla_model3") == p
     assert glc_checkpoint_path(_glc_cfg(["controller.feedforward=none", "controller.feedforward_steps=0"]).controller,
                                nominal, "dynamic", 0.1, "tesla_model3") == p
+    assert glc_checkpoint_path(_glc_cfg(["controller.steer_filter_s=0"]).controller, nominal, "dynamic", 0.1,
+                               "tesla_model3") == p
     with pytest.raises(ValueError, match="unknown feedforward 'preview'"):
         run(_glc_cfg(["controller.feedforward=preview"]), tmp_path / "ff")
     prius = make_params(get_vehicle("toyota_prius"), 1, dtype=torch.float64)

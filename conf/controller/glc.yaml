@@ -12,11 +12,12 @@ desired: null         # algorithm1 (paper) | lookahead
 lookahead_steps: null
 rate_weight: null
 horizon_steps: null
-steer_rate_limit_rad_s: null  # rad/s: the network outputs the steering rate, bounded by this; 0 = off (HardTanh)
+steer_rate_limit_rad_s: null  # rad/s: the command moves at most this far per second (straight-through gradient); 0 = off
 horizon_loss: null    # end | every_step | closed_loop: where along the H-step GVM rollout the error is taken (closed_loop: the GLC re-evaluated at each predicted state)
 rate_reduce: null     # mean | max: the rate term over the rollout's H commands, their mean or each row's largest
 feedforward: null     # none | curvature: the command adds atan(wheelbase * curvature) of the reference ...
 feedforward_steps: null  # ... this many steps of v*t_s ahead of the car (curvature)
+steer_filter_s: null  # s: time constant of a first-order low-pass on the command (the loss's rollout sees it); 0 = off
 hidden_dim: 32
 heads: 2
 num_layers: 2

@@ -43,7 +43,7 @@ GLC_OUT_KEYS = ["steer_cmd_rad"]
 #: older behaviour (every preset's): at that value they stay out of the checkpoint hash (older files
 #: stay valid), and a results.json without them reads as that value
 LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean",
-                                          "feedforward": "none", "feedforward_steps": 0.0}
+                                          "feedforward": "none", "feedforward_steps": 0.0, "steer_filter_s": 0.0}
 #: the command's feedforward (``controller.feedforward``; models/glc.py)
 FEEDFORWARDS = ("none", "curvature")
 

@@ -105,15 +105,16 @@ class _Steer(nn.Module):
     """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward."""
 
     def __init__(self, glc: GraphLateralController, t_s: float, desired: str, lookahead_steps: float,
-                 steer_rate_limit_rad_s: float, feedforward_steps: float | None):
+                 steer_rate_limit_rad_s: float, feedforward_steps: float | None, steer_filter_s: float):
         super().__init__()
         self.glc = glc
         self.t_s, self.desired, self.lookahead_steps = t_s, desired, lookahead_steps
         self.steer_rate_limit_rad_s, self.feedforward_steps = steer_rate_limit_rad_s, feedforward_steps
+        self.steer_filter_s = steer_filter_s
 
     def forward(self, rows: Mapping) -> Tensor:
         return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps, self.steer_rate_limit_rad_s,
-                                self.feedforward_steps)[0]
+                                self.feedforward_steps, self.steer_filter_s)[0]
 
 
 class OnlineGLCLearner:
@@ -129,7 +130,7 @@ class OnlineGLCLearner:
             position RMSE (m) exceeds it (0 = always, the paper's runs); a float or E floats.
         train_gvm, train_glc: False freezes that network (losses are still computed and returned).
         glc_error, desired, lookahead_steps, rate_weight, horizon_steps, steer_rate_limit_rad_s,
-            horizon_loss, rate_reduce, feedforward_steps: ``GLCLoss``'s.
+            horizon_loss, rate_reduce, feedforward_steps, steer_filter_s: ``GLCLoss``'s.
         glc_loss: the GLC's LossModule class (a subclass of ``GLCLoss`` for another error, e.g.
             one overriding ``position_error``).
         compile: run the online step and the policy forward through ``torch.compile``.
@@ -141,7 +142,7 @@ class OnlineGLCLearner:
                  glc_error: str = "xy", desired: str = "algorithm1", lookahead_steps: float = 1.0,
                  rate_weight: float = 0.0, horizon_steps: int = 1, steer_rate_limit_rad_s: float = 0.0,
                  horizon_loss: str = "end", rate_reduce: str = "mean", feedforward_steps: float | None = None,
-                 glc_loss: type[GLCLoss] = GLCLoss,
+                 steer_filter_s: float = 0.0, glc_loss: type[GLCLoss] = GLCLoss,
                  compile: bool = False):
         if int(num_learners) < 1:
             raise ValueError(f"num_learners must be >= 1, got {num_learners!r}")
@@ -151,7 +152,8 @@ class OnlineGLCLearner:
                              rate_weight=float(rate_weight), horizon_steps=int(horizon_steps),
                              steer_rate_limit_rad_s=float(steer_rate_limit_rad_s), horizon_loss=str(horizon_loss),
                              rate_reduce=str(rate_reduce),
-                             feedforward_steps=None if feedforward_steps is None else float(feedforward_steps))
+                             feedforward_steps=None if feedforward_steps is None else float(feedforward_steps),
+                             steer_filter_s=float(steer_filter_s))
         # skeletons: the learners' weights are ``self.weights``, given to them by functional_call
         # (a G2O's parameters are not even that: it reads its segment, ``FlatLayout``)
         gvm, glc = copy.deepcopy(gvm).requires_grad_(False), copy.deepcopy(glc).requires_grad_(False)
@@ -159,7 +161,7 @@ class OnlineGLCLearner:
         self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error,
                                  **{k: v for k, v in self.settings.items() if k != "glc_error"})
         self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps), float(steer_rate_limit_rad_s),
-                                    self.settings["feedforward_steps"])
+                                    self.settings["feedforward_steps"], self.settings["steer_filter_s"])
         self._nets = {"gvm": gvm, "glc": glc}
         self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
         #: the learners' weights, [E, P] per network (the truth; the modules are skeletons)

@@ -4,6 +4,7 @@
     w       = MLP_c((phi_c^desired)^f - (phi_c^current)^f)   (4 M -> 1)
     delta_k = clamp(2 w, -1, 1)  (rad)
     delta_k = clamp(2 w + atan(l kappa(s + n v t_s)), -1, 1)  (ours, ``feedforward_steps`` n, None = off)
+    delta_k <- delta_{k-1} + a (delta_k - delta_{k-1}),  a = t_s / (tau + t_s)  (ours, ``steer_filter_s`` tau > 0)
     delta_k <- delta_{k-1} + clamp(delta_k - delta_{k-1}, -r t_s, r t_s)  (ours, ``steer_rate_limit_rad_s`` r > 0)
 
 **Curvature feedforward (ours).** With n given (>= 0) the network's output is added to the
@@ -23,6 +24,14 @@ exits from the circuit in 1500 steps for seeds 0 and 1) and the network's output
 prev + c tanh(w) (12 to 19 exits; our guess: its warm start on Stanley's states, whose previous
 command was already close to right, taught it small increments, not to correct its own command).
 
+**Low-pass command (ours).** With tau > 0 the command is the network's passed through a first-order
+low-pass of time constant tau (backward Euler of tau d delta / dt = u - delta, its state the previous
+command ``prev_steer_cmd_rad``). A one-step jump of the network's command reaches the car as a
+fraction a of it per step, so the chatter and the single-step spikes of the steering rate shrink
+by construction. It is linear: its gradient is a everywhere (it neither vanishes nor is replaced,
+unlike the limiter's), and the loss's GVM rollout sees the filtered command, in the closed-loop
+rollout at every step with the rollout's own previous command as the filter's state.
+
 ``GraphLateralController.command(rows, ...)`` is the one place the steering command is computed
 from the env's observation (desired point, G_c features, network): the policy and ``GLCLoss`` both
 call it.
@@ -39,7 +48,7 @@ from glc_torchrl.models.graphs import desired_from_td, glc_inputs_from_td, make_
 from glc_torchrl.models.gvm import make_mlp
 from glc_torchrl.reference import REF_CURVATURE
 
-__all__ = ["GraphLateralController", "curvature_feedforward", "hardtanh2", "rate_limited"]
+__all__ = ["GraphLateralController", "curvature_feedforward", "hardtanh2", "low_pass", "rate_limited"]
 
 
 def hardtanh2(w: Tensor) -> Tensor:
@@ -53,6 +62,13 @@ def rate_limited(delta: Tensor, prev: Tensor, max_step_rad: float) -> Tensor:
     c = float(max_step_rad)
     limited = prev + torch.clamp(delta - prev, -c, c)
     return delta + (limited - delta).detach()
+
+
+def low_pass(delta: Tensor, prev: Tensor, t_s: float, tau_s: float) -> Tensor:
+    """``prev + a (delta - prev)``, ``a = t_s / (tau_s + t_s)``: one step of a first-order low-pass of
+    time constant ``tau_s`` (s, > 0) whose state is ``prev`` (module doc)."""
+    a = float(t_s) / (float(tau_s) + float(t_s))
+    return prev + a * (delta - prev)
 
 
 def curvature_feedforward(rows: Mapping, t_s: float, steps: float) -> Tensor:
@@ -98,12 +114,14 @@ class GraphLateralController(nn.Module):
         return hardtanh2(self.raw(x, edge_attr))
 
     def command(self, rows: Mapping, t_s: float, desired: str = "algorithm1", lookahead_steps: float = 1.0,
-                steer_rate_limit_rad_s: float = 0.0, feedforward_steps: float | None = None) -> tuple[Tensor, Tensor]:
+                steer_rate_limit_rad_s: float = 0.0, feedforward_steps: float | None = None,
+                steer_filter_s: float = 0.0) -> tuple[Tensor, Tensor]:
         """``(delta [N] float32 rad, Y_d [N, 6])`` for the observation rows (env keys, batch [N]).
 
         ``desired``/``lookahead_steps``: how Y_d is chosen (``graphs.desired_from_td``).
         ``steer_rate_limit_rad_s`` > 0: the command rate-limited from ``prev_steer_cmd_rad`` (module doc).
         ``feedforward_steps`` (None = off): the curvature feedforward n steps ahead (module doc).
+        ``steer_filter_s`` > 0: the command low-passed from ``prev_steer_cmd_rad`` (module doc).
         """
         y_d = desired_from_td(rows, desired, t_s, lookahead_steps)
         x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d)
@@ -111,6 +129,8 @@ class GraphLateralController(nn.Module):
         if feedforward_steps is not None:  # hardtanh2(w + ff / 2) = clamp(2 w + ff, -1, 1): scaling by 2 is exact
             w = w + 0.5 * curvature_feedforward(rows, t_s, feedforward_steps)
         delta = hardtanh2(w)
+        if steer_filter_s > 0.0:
+            delta = low_pass(delta, rows["prev_steer_cmd_rad"].to(delta.dtype), t_s, steer_filter_s)
         if steer_rate_limit_rad_s > 0.0:
             delta = rate_limited(delta, rows["prev_steer_cmd_rad"].to(delta.dtype), steer_rate_limit_rad_s * float(t_s))
         return delta, y_d
