@@ -297,6 +297,10 @@ class GLCLoss(LossModule):
         if not (math.isfinite(steer_filter_s) and steer_filter_s >= 0.0):
             raise ValueError(f"GLCLoss: steer_filter_s must be finite and >= 0 (0 = off), got {steer_filter_s!r}")
         self.steer_filter_s = float(steer_filter_s)
+        #: ``GraphLateralController.command``'s settings, for the loss's commands and the policy's
+        self.command_settings = dict(desired=self.desired, lookahead_steps=self.lookahead_steps,
+                                     steer_rate_limit_rad_s=self.steer_rate_limit_rad_s,
+                                     feedforward_steps=self.feedforward_steps, steer_filter_s=self.steer_filter_s)
         self.glc = glc
         self.gvm = gvm
         self.t_s = float(t_s)
@@ -309,6 +313,10 @@ class GLCLoss(LossModule):
             psi = desired[..., 2]
             e = (-torch.sin(psi) * e[..., 0] + torch.cos(psi) * e[..., 1]).unsqueeze(-1)
         return e
+
+    def command(self, rows: Mapping) -> tuple[Tensor, Tensor]:
+        """``(delta, Y_d)`` of the GLC at the observation ``rows`` with this loss's settings."""
+        return self.glc.command(rows, self.t_s, **self.command_settings)
 
     def _gvm(self, *args):
         """The GVM with its parameters detached (a call with parameters that need no gradient, as
@@ -337,8 +345,7 @@ class GLCLoss(LossModule):
             errs.append(self.position_error(interpolate_window(rows["ref_window"], obs["progress_s_m"]), state).float())
             if j + 1 < self.horizon_steps:
                 prev = delta
-                delta = self.glc.command(obs, self.t_s, self.desired, self.lookahead_steps,
-                                         self.steer_rate_limit_rad_s, self.feedforward_steps, self.steer_filter_s)[0]
+                delta = self.command(obs)[0]
         return errs, rates
 
     def forward(self, tensordict):
@@ -352,8 +359,7 @@ class GLCLoss(LossModule):
         X = state_from_td(rows)
         _, throttle, brake = _actions(rows)
         w, n = ok.to(X.dtype), ok.sum()
-        delta32, desired = self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps,
-                                            self.steer_rate_limit_rad_s, self.feedforward_steps, self.steer_filter_s)
+        delta32, desired = self.command(rows)
         delta = delta32.to(X.dtype)
         wf = w.float()
         if self.horizon_loss == "closed_loop":

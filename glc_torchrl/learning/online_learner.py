@@ -102,19 +102,16 @@ def grads_over_learners(terms: Callable, num_learners: int, in_graph: bool = Fal
 
 
 class _Steer(nn.Module):
-    """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward."""
+    """delta [N] of the GLC for observation rows: ``GraphLateralController.command`` as a forward,
+    with the settings of the learner's ``GLCLoss`` (``command_settings``)."""
 
-    def __init__(self, glc: GraphLateralController, t_s: float, desired: str, lookahead_steps: float,
-                 steer_rate_limit_rad_s: float, feedforward_steps: float | None, steer_filter_s: float):
+    def __init__(self, glc: GraphLateralController, t_s: float, settings: Mapping):
         super().__init__()
         self.glc = glc
-        self.t_s, self.desired, self.lookahead_steps = t_s, desired, lookahead_steps
-        self.steer_rate_limit_rad_s, self.feedforward_steps = steer_rate_limit_rad_s, feedforward_steps
-        self.steer_filter_s = steer_filter_s
+        self.t_s, self.settings = t_s, dict(settings)
 
     def forward(self, rows: Mapping) -> Tensor:
-        return self.glc.command(rows, self.t_s, self.desired, self.lookahead_steps, self.steer_rate_limit_rad_s,
-                                self.feedforward_steps, self.steer_filter_s)[0]
+        return self.glc.command(rows, self.t_s, **self.settings)[0]
 
 
 class OnlineGLCLearner:
@@ -160,8 +157,7 @@ class OnlineGLCLearner:
         self.gvm_loss = GVMLoss(gvm, t_s)
         self.glc_loss = glc_loss(glc, gvm, t_s, error=glc_error,
                                  **{k: v for k, v in self.settings.items() if k != "glc_error"})
-        self._steer_module = _Steer(glc, self.t_s, desired, float(lookahead_steps), float(steer_rate_limit_rad_s),
-                                    self.settings["feedforward_steps"], self.settings["steer_filter_s"])
+        self._steer_module = _Steer(glc, self.t_s, self.glc_loss.command_settings)
         self._nets = {"gvm": gvm, "glc": glc}
         self.layout = {k: FlatLayout(m) for k, m in self._nets.items()}
         #: the learners' weights, [E, P] per network (the truth; the modules are skeletons)
