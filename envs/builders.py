@@ -163,7 +163,7 @@ GLC_ERRORS = {"paper": "xy", "xy": "xy", "lateral": "lateral"}
 #: the controller.* fields a GLC variant presets (null = the variant's value)
 VARIANT_FIELDS = ("error", "desired", "lookahead_steps", "horizon_steps", "rate_weight", "gvm_bias", "gvm_frame",
                   "steer_rate_limit_rad_s", "horizon_loss", "rate_reduce", "feedforward",
-                  "feedforward_steps", "steer_filter_s")
+                  "feedforward_steps", "steer_filter_s", "preview_steps")
 
 
 def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt_s: float,
@@ -268,7 +268,7 @@ def make_glc_learners(cfg, plant: Plant, nominal_params: TensorDictBase, dt_s: f
     def fresh(seed: int) -> OnlineGLCLearner:  # the initial networks of controller.seed = seed
         torch.manual_seed(int(seed))
         gvm = GraphVehicleModel(**net, bias=bool(v["gvm_bias"]), frame=str(v["gvm_frame"]))
-        glc = GraphLateralController(**net)
+        glc = GraphLateralController(**net, preview_steps=v["preview_steps"])
         return OnlineGLCLearner(gvm, glc, dt_s, lr_gvm=cfg.pretrain_lr_gvm, lr_glc=cfg.pretrain_lr_glc,
                                 compile=compile_step, **kw)
 

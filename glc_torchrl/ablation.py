@@ -41,7 +41,8 @@ def settings_of(rec: Mapping) -> tuple | None:
     glc = res.get("glc")
     if rec.get("controller") != "glc" or not isinstance(glc, Mapping):
         return None
-    return tuple((k, glc.get(k, LATER_SETTING_DEFAULTS.get(k))) for k in SETTING_KEYS)
+    values = ((k, glc.get(k, LATER_SETTING_DEFAULTS.get(k))) for k in SETTING_KEYS)
+    return tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in values)  # results.json: lists
 
 
 def _job_number(rec: Mapping) -> int:

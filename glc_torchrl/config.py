@@ -182,6 +182,10 @@ class GLCConfig(ControllerConfig):
     feedforward_steps: Optional[float] = in_range(None, "[0, 100]")
     # time constant (s) of a first-order low-pass on the GLC's command (models/glc.py); 0 = off (paper)
     steer_filter_s: Optional[float] = in_range(None, "[0, 10]")
+    # G_c sees the road ahead: one preview node per n, the reference point n steps of v*t_s ahead
+    # (its heading change and curvature; models/graphs.py); [] = none (paper). Each n > 0; the
+    # env's reference window ends 40 waypoints ahead (points past it are clamped to its end)
+    preview_steps: Optional[List[float]] = None
     hidden_dim: int = in_range(32, "[1, 4096]")
     heads: int = in_range(2, "[1, 64]")
     num_layers: int = in_range(2, "[1, 64]")

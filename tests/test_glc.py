@@ -629,3 +629,48 @@ def test_rate_reduce_max_takes_each_rows_sharpest_command(stadium_track):
     assert one_peak == pytest.approx(one_mean, rel=1e-6)
     with pytest.raises(ValueError, match="rate_reduce"):
         GLCLoss(glc, gvm, 0.1, rate_reduce="median", **kw)
+
+
+def test_preview_nodes_see_the_reference_ahead_and_change_the_command(stadium_track):
+    """``preview_steps``: one ``preview`` node of G_c per n, the reference n steps of ``v t_s`` ahead:
+    its features are (s_p - s, the path's heading change to it, atan(l kappa_p)) (the stadium: its
+    straight, then its arc of radius 40 m); the network's signature names them (an empty list
+    keeps the paper's G_c and its signature); the command and both rollouts' gradients reach the
+    preview weights; zero or negative steps are refused."""
+    from glc_torchrl.models.graphs import GLC_PREVIEW_EDGE, preview_features
+
+    env = _env(stadium_track, "kinematic", 1, start_s_m=120.0)
+    ro = env.rollout(60, compose(StanleySine(), make_pid()), break_when_any_done=False).reshape(-1)
+    steps = (5.0, 10.0, 20.0)
+    x, edge = preview_features(ro, 0.1, steps)
+    assert x.shape == (ro.shape[0], 3, 3) and edge.shape == (ro.shape[0], 12, 1)
+    torch.testing.assert_close(edge[0, :, 0], torch.tensor([0.5] * 4 + [1.0] * 4 + [2.0] * 4, dtype=edge.dtype))
+    s = ro["progress_s_m"]
+    for k, n in enumerate(steps):
+        s_q = s + n * 0.1 * ro["speed_m_s"]
+        torch.testing.assert_close(x[:, k, 0], s_q - s)
+        kappa = stadium_track.sample(s_q)["curvature_1_m"]
+        away = (s_q - 150.0).abs() > 3.0  # the straight-to-arc step, where the window interpolates across it
+        torch.testing.assert_close(x[away, k, 2], torch.atan(ro["params", "wheelbase_m"] * kappa)[away],
+                                   rtol=0, atol=1e-5)
+        heading = lambda q: stadium_track.sample(q)["heading_rad"]  # noqa: E731
+        turn = torch.atan2(torch.sin(heading(s_q) - heading(s)), torch.cos(heading(s_q) - heading(s)))
+        torch.testing.assert_close(x[:, k, 1], turn, rtol=0, atol=2e-3)
+    assert (x[:, 2, 2] > 0).any() and (x[:, 0, 2].abs() < 1e-9).any()  # some rows see the arc, some only straight
+    gvm, glc = _nets(preview_steps=list(steps))
+    assert glc.spec.num_nodes("preview") == 3 and glc.spec.num_edges(GLC_PREVIEW_EDGE) == 12
+    assert glc.config["preview_steps"] == list(steps) and "preview_steps" not in _nets()[1].config
+    delta, _ = glc.command(ro, 0.1, "lookahead", 3.0)
+    preview_weights = [p for n_, p in glc.named_parameters() if "preview" in n_]
+    assert preview_weights
+    ro_far = ro.clone()
+    ro_far["ref_window"][..., 4] += 0.02  # another curvature ahead: another command
+    assert not torch.equal(glc.command(ro_far, 0.1, "lookahead", 3.0)[0], delta)
+    kw = dict(error="lateral", desired="lookahead", lookahead_steps=3, horizon_steps=3)
+    for horizon_loss in ("end", "closed_loop"):
+        glc.zero_grad()
+        GLCLoss(glc, gvm, 0.1, horizon_loss=horizon_loss, **kw)(ro)["loss_glc"].backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in preview_weights)
+    for bad in ([0.0], [-2.0], [float("nan")]):
+        with pytest.raises(ValueError, match="preview_steps"):
+            GraphLateralController(preview_steps=bad)

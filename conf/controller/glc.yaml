@@ -18,6 +18,7 @@ rate_reduce: null     # mean | max: the rate term over the rollout's H commands,
 feedforward: null     # none | curvature: the command adds atan(wheelbase * curvature) of the reference ...
 feedforward_steps: null  # ... this many steps of v*t_s ahead of the car (curvature)
 steer_filter_s: null  # s: time constant of a first-order low-pass on the command (the loss's rollout sees it); 0 = off
+preview_steps: null   # [n, ...]: G_c's preview nodes, the reference n steps of v*t_s ahead (heading change, curvature); [] = off
 hidden_dim: 32
 heads: 2
 num_layers: 2

@@ -43,7 +43,8 @@ GLC_OUT_KEYS = ["steer_cmd_rad"]
 #: older behaviour (every preset's): at that value they stay out of the checkpoint hash (older files
 #: stay valid), and a results.json without them reads as that value
 LATER_SETTING_DEFAULTS: dict[str, Any] = {"steer_rate_limit_rad_s": 0.0, "horizon_loss": "end", "rate_reduce": "mean",
-                                          "feedforward": "none", "feedforward_steps": 0.0, "steer_filter_s": 0.0}
+                                          "feedforward": "none", "feedforward_steps": 0.0, "steer_filter_s": 0.0,
+                                          "preview_steps": ()}
 #: the command's feedforward (``controller.feedforward``; models/glc.py)
 FEEDFORWARDS = ("none", "curvature")
 
@@ -73,6 +74,7 @@ def resolve_variant(variant: str, **overrides: Any) -> dict[str, Any]:
             raise ValueError(f"glc: {k!r} is not a variant setting; settings: {', '.join(out)}")
         if v is not None:
             out[k] = v
+    out["preview_steps"] = tuple(float(n) for n in out["preview_steps"])  # a list from a config or a results.json
     return out
 
 

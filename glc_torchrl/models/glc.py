@@ -38,7 +38,8 @@ call it.
 """
 from __future__ import annotations
 
-from typing import Mapping
+import math
+from typing import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -86,18 +87,25 @@ class GraphLateralController(nn.Module):
         hidden_dim, heads, num_layers, out_dim: G2O_c (``out_dim`` = the paper's M_c).
         mlp_hidden, mlp_layers: MLP_c hidden width and number of hidden layers.
         current_to_desired: ``"all"`` (16 edges, default) or ``"same"`` (``make_glc_spec``).
+        preview_steps: one ``preview`` node of G_c per n, the reference point n steps of ``v t_s``
+            ahead (``graphs.preview_features``); empty (default): G_c as the paper's.
         out_init_scale: the last layer of MLP_c is scaled by this at construction (1 = PyTorch's
             default init; smaller starts the untrained controller near delta = 0).
     """
 
     def __init__(self, hidden_dim: int = 32, heads: int = 2, num_layers: int = 2, out_dim: int = 16,
                  mlp_hidden: int = 64, mlp_layers: int = 2, current_to_desired: str = "all",
-                 out_init_scale: float = 0.1):
+                 out_init_scale: float = 0.1, preview_steps: Sequence[float] = ()):
         super().__init__()
+        self.preview_steps = tuple(float(n) for n in preview_steps)
+        if not all(math.isfinite(n) and n > 0.0 for n in self.preview_steps):
+            raise ValueError(f"GraphLateralController: preview_steps must be > 0, got {list(preview_steps)}")
         self.config = dict(kind="glc", hidden_dim=int(hidden_dim), heads=int(heads), num_layers=int(num_layers),
                            out_dim=int(out_dim), mlp_hidden=int(mlp_hidden), mlp_layers=int(mlp_layers),
                            current_to_desired=str(current_to_desired))
-        self.spec = make_glc_spec(current_to_desired)
+        if self.preview_steps:  # only then: the checkpoints of the paper's G_c keep their signature
+            self.config["preview_steps"] = list(self.preview_steps)
+        self.spec = make_glc_spec(current_to_desired, len(self.preview_steps))
         self.g2o = G2O(self.spec, hidden_dim, heads, num_layers, out_dim)
         self.mlp = make_mlp(4 * out_dim, mlp_hidden, mlp_layers, 1)
         with torch.no_grad():
@@ -124,7 +132,8 @@ class GraphLateralController(nn.Module):
         ``steer_filter_s`` > 0: the command low-passed from ``prev_steer_cmd_rad`` (module doc).
         """
         y_d = desired_from_td(rows, desired, t_s, lookahead_steps)
-        x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d)
+        x, ea = glc_inputs_from_td(rows, t_s, spec=self.spec, dtype=torch.float32, desired=y_d,
+                                   preview_steps=self.preview_steps)
         w = self.raw(x, ea)
         if feedforward_steps is not None:  # hardtanh2(w + ff / 2) = clamp(2 w + ff, -1, 1): scaling by 2 is exact
             w = w + 0.5 * curvature_feedforward(rows, t_s, feedforward_steps)

@@ -28,6 +28,14 @@ rotation of car and path, and there is no 2 pi wrap of an absolute heading. ``s_
   ``make_glc_spec(current_to_desired="same")`` gives the same-wheel-only variant (4 edges, where
   each desired node has one incoming edge of that type and its attention is trivially 1).
 
+**Preview nodes** (ours, ``make_glc_spec(preview_points=K)``, ``GraphLateralController(preview_steps=...)``):
+K nodes of type ``preview`` [K x 3], one per n of ``preview_steps``: the reference point n steps of
+``v t_s`` ahead of the car's progress (on ``ref_window``), with features ``[s_p - s, wrap(heading_p -
+ref_heading(s)), atan(l kappa_p)]``: how far ahead, how far the path turns before it, and the
+kinematic steer its curvature asks for (rad). ``("preview", "ahead", "desired")``: each preview
+node to each desired wheel (4 K edges), feature ``n t_s`` (s). The paper's G_c has none (K = 0);
+with them the network sees the road beyond its one desired point, as the MPC's 40-point horizon does.
+
 **Desired wheels** (from Algorithm 1's point ``desired`` = (x, y, heading, v, kappa, s), which lies
 on the centre line): the wheels of a car whose CW is at the desired point with the reference
 heading there. In the Frenet frame of the path that car is aligned with the path, so to first order
@@ -57,7 +65,7 @@ import torch
 from torch import Tensor
 
 from glc_torchrl.models.g2o import EdgeType, HeteroGraphSpec
-from glc_torchrl.reference import interpolate_window, project_on_window
+from glc_torchrl.reference import REF_CURVATURE, interpolate_window, project_on_window
 
 __all__ = [
     "WHEELS",
@@ -72,6 +80,9 @@ __all__ = [
     "GLC_CUR_EDGE",
     "GLC_DES_EDGE",
     "GLC_CUR_DES_EDGE",
+    "GLC_PREVIEW_EDGE",
+    "PREVIEW_FEATURES",
+    "preview_features",
     "GLC_SPEC",
     "make_glc_spec",
     "wheel_offsets_body",
@@ -107,21 +118,32 @@ GVM_SPEC = HeteroGraphSpec(
 GLC_CUR_EDGE: EdgeType = ("current", "near", "current")
 GLC_DES_EDGE: EdgeType = ("desired", "near", "desired")
 GLC_CUR_DES_EDGE: EdgeType = ("current", "to", "desired")
+GLC_PREVIEW_EDGE: EdgeType = ("preview", "ahead", "desired")
+#: features of a preview node (``preview_features``)
+PREVIEW_FEATURES = 3
 
 
-def make_glc_spec(current_to_desired: str = "all") -> HeteroGraphSpec:
-    """G_c; ``current_to_desired``: ``"all"`` (16 edges, default) or ``"same"`` (wheel i -> wheel i)."""
+def make_glc_spec(current_to_desired: str = "all", preview_points: int = 0) -> HeteroGraphSpec:
+    """G_c; ``current_to_desired``: ``"all"`` (16 edges, default) or ``"same"`` (wheel i -> wheel i);
+    ``preview_points`` K > 0 adds K ``preview`` nodes (``preview_features``), each with an edge to
+    each desired wheel (``GLC_PREVIEW_EDGE``, feature: how far ahead the point is, s)."""
     if current_to_desired == "all":
         cd = tuple((i, j) for i in range(4) for j in range(4))
     elif current_to_desired == "same":
         cd = tuple((i, i) for i in range(4))
     else:
         raise ValueError(f"current_to_desired must be 'all' or 'same', got {current_to_desired!r}")
-    return HeteroGraphSpec(
-        node_types={"current": (4, 4), "desired": (4, 3)},
-        edge_types={GLC_CUR_EDGE: WHEEL_WHEEL_PAIRS, GLC_DES_EDGE: WHEEL_WHEEL_PAIRS, GLC_CUR_DES_EDGE: cd},
-        edge_dims={GLC_CUR_EDGE: 1, GLC_DES_EDGE: 1, GLC_CUR_DES_EDGE: 1},
-    )
+    k = int(preview_points)
+    if k < 0:
+        raise ValueError(f"preview_points must be >= 0, got {preview_points!r}")
+    nodes = {"current": (4, 4), "desired": (4, 3)}
+    edges = {GLC_CUR_EDGE: WHEEL_WHEEL_PAIRS, GLC_DES_EDGE: WHEEL_WHEEL_PAIRS, GLC_CUR_DES_EDGE: cd}
+    dims = {GLC_CUR_EDGE: 1, GLC_DES_EDGE: 1, GLC_CUR_DES_EDGE: 1}
+    if k:
+        nodes["preview"] = (k, PREVIEW_FEATURES)
+        edges[GLC_PREVIEW_EDGE] = tuple((p, w) for p in range(k) for w in range(4))
+        dims[GLC_PREVIEW_EDGE] = 1
+    return HeteroGraphSpec(node_types=nodes, edge_types=edges, edge_dims=dims)
 
 
 GLC_SPEC = make_glc_spec("all")
@@ -275,17 +297,44 @@ def desired_from_td(td: Mapping, mode: str = "algorithm1", t_s: float = 0.1, loo
     raise ValueError(f"unknown desired-point mode {mode!r}; valid: {', '.join(DESIRED_MODES)}")
 
 
+def preview_features(td: Mapping, t_s: float, steps: tuple[float, ...], *, dtype: torch.dtype | None = None
+                     ) -> tuple[Tensor, Tensor]:
+    """The road ahead as G_c's ``preview`` nodes: for each n of ``steps``, the reference point
+    ``n v t_s`` ahead of the car's progress on ``ref_window`` (``desired_from_td("lookahead")``).
+    Returns the node features ``[B, K, 3]``: ``(s_p - s`` (m), ``wrap(heading_p - ref_heading(s))``
+    (rad: how far the path turns before it), ``atan(l kappa_p)`` (rad: the kinematic steer its
+    curvature asks for, wheelbase ``l``)``)``, relative quantities as the desired nodes'; and the
+    edge features of ``GLC_PREVIEW_EDGE`` ``[B, 4 K, 1]``: ``n t_s`` (s), the same for a point's four edges."""
+    s = td["progress_s_m"]
+    ref_heading = td["pose"][..., 2] - td["heading_error_rad"]
+    wheelbase = _params(td, "wheelbase_m")
+    feats = []
+    for n in steps:
+        p = desired_from_td(td, "lookahead", t_s, float(n))  # [B, 6]
+        feats.append(torch.stack([p[..., 5] - s, wrap_angle_t(p[..., 2] - ref_heading),
+                                  torch.atan(wheelbase * p[..., REF_CURVATURE])], dim=-1))
+    x = torch.stack(feats, dim=-2)
+    ahead = torch.tensor([float(n) * float(t_s) for n in steps for _ in range(4)], dtype=x.dtype, device=x.device)
+    edge = ahead.view(1, -1, 1).expand(x.shape[0], -1, 1)
+    return (x, edge) if dtype is None else (x.to(dtype), edge.to(dtype))
+
+
 def glc_inputs_from_td(td: Mapping, t_s: float | Tensor, *, spec: HeteroGraphSpec = GLC_SPEC,
-                       dtype: torch.dtype | None = None, desired: Tensor | None = None
-                       ) -> tuple[dict[str, Tensor], dict[EdgeType, Tensor]]:
+                       dtype: torch.dtype | None = None, desired: Tensor | None = None,
+                       preview_steps: tuple[float, ...] = ()) -> tuple[dict[str, Tensor], dict[EdgeType, Tensor]]:
     """``glc_graph_inputs`` from the env TensorDict; the reference heading is ``pose[:, 2] - heading_error``.
-    ``desired``: Y_d [B, 6] (default: the env's Algorithm-1 ``desired``)."""
+    ``desired``: Y_d [B, 6] (default: the env's Algorithm-1 ``desired``). ``preview_steps`` (a spec
+    with as many ``preview`` nodes): their features (``preview_features``)."""
     he = td["heading_error_rad"]
     ref_heading = td["pose"][..., 2] - he
     desired = td["desired"] if desired is None else desired
-    return glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], he, td["prev_steer_cmd_rad"], td["lateral_error_m"],
-                            td["progress_s_m"], ref_heading, desired, _params(td, "wheelbase_m"),
-                            _params(td, "track_front_m"), _params(td, "track_rear_m"), t_s, spec=spec, dtype=dtype)
+    x, edge_attr = glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], he, td["prev_steer_cmd_rad"],
+                                    td["lateral_error_m"], td["progress_s_m"], ref_heading, desired,
+                                    _params(td, "wheelbase_m"), _params(td, "track_front_m"),
+                                    _params(td, "track_rear_m"), t_s, spec=spec, dtype=dtype)
+    if preview_steps:
+        x["preview"], edge_attr[GLC_PREVIEW_EDGE] = preview_features(td, float(t_s), tuple(preview_steps), dtype=dtype)
+    return x, edge_attr
 
 
 def observation_on_window(rows: Mapping, state: Tensor, prev_steer_rad: Tensor) -> dict:
