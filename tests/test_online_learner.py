@@ -59,7 +59,8 @@ def _learner(variant, E=1, seed=0, loss=GLCLoss, compile=False, **settings):
     """A fresh learner of ``variant``'s settings, any of them replaced by ``settings``."""
     v = {**GLC_VARIANTS[variant], **settings}
     torch.manual_seed(seed)
-    gvm, glc = GraphVehicleModel(bias=v["gvm_bias"], frame=v["gvm_frame"]), GraphLateralController()
+    gvm = GraphVehicleModel(bias=v["gvm_bias"], frame=v["gvm_frame"])
+    glc = GraphLateralController(preview_steps=v["preview_steps"])
     return OnlineGLCLearner(gvm, glc, 0.1, num_learners=E, lr_glc=1e-3, glc_error=v["error"], desired=v["desired"],
                             lookahead_steps=v["lookahead_steps"], rate_weight=v["rate_weight"],
                             horizon_steps=v["horizon_steps"], horizon_loss=v["horizon_loss"],
@@ -359,7 +360,8 @@ CLOSED_LOOP = dict(horizon_loss="closed_loop", horizon_steps=2, lookahead_steps=
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("E,settings", [(1, {}), (3, {}), pytest.param(1, CLOSED_LOOP, id="1-closed_loop")])
+@pytest.mark.parametrize("E,settings", [(1, {}), (3, {}), pytest.param(1, CLOSED_LOOP, id="1-closed_loop"),
+                                        pytest.param(3, {**CLOSED_LOOP, "preview_steps": (3.0, 6.0)}, id="3-preview")])
 def test_compiled_gradients_equal_eager_gradients(stadium_track, E, settings):
     """One call of the compiled online step against the eager one, gradients element by element,
     for one learner and for three (a toy error: the GLC loss of a subclass), and for the closed-loop
