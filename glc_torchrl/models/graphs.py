@@ -297,6 +297,11 @@ def desired_from_td(td: Mapping, mode: str = "algorithm1", t_s: float = 0.1, loo
     raise ValueError(f"unknown desired-point mode {mode!r}; valid: {', '.join(DESIRED_MODES)}")
 
 
+def _reference_heading(td: Mapping) -> Tensor:
+    """The reference heading at the car's s (rad): its heading minus its heading error."""
+    return td["pose"][..., 2] - td["heading_error_rad"]
+
+
 def preview_features(td: Mapping, t_s: float, steps: tuple[float, ...], *, dtype: torch.dtype | None = None
                      ) -> tuple[Tensor, Tensor]:
     """The road ahead as G_c's ``preview`` nodes: for each n of ``steps``, the reference point
@@ -306,7 +311,7 @@ def preview_features(td: Mapping, t_s: float, steps: tuple[float, ...], *, dtype
     curvature asks for, wheelbase ``l``)``)``, relative quantities as the desired nodes'; and the
     edge features of ``GLC_PREVIEW_EDGE`` ``[B, 4 K, 1]``: ``n t_s`` (s), the same for a point's four edges."""
     s = td["progress_s_m"]
-    ref_heading = td["pose"][..., 2] - td["heading_error_rad"]
+    ref_heading = _reference_heading(td)
     wheelbase = _params(td, "wheelbase_m")
     feats = []
     for n in steps:
@@ -325,11 +330,10 @@ def glc_inputs_from_td(td: Mapping, t_s: float | Tensor, *, spec: HeteroGraphSpe
     """``glc_graph_inputs`` from the env TensorDict; the reference heading is ``pose[:, 2] - heading_error``.
     ``desired``: Y_d [B, 6] (default: the env's Algorithm-1 ``desired``). ``preview_steps`` (a spec
     with as many ``preview`` nodes): their features (``preview_features``)."""
-    he = td["heading_error_rad"]
-    ref_heading = td["pose"][..., 2] - he
     desired = td["desired"] if desired is None else desired
-    x, edge_attr = glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], he, td["prev_steer_cmd_rad"],
-                                    td["lateral_error_m"], td["progress_s_m"], ref_heading, desired,
+    x, edge_attr = glc_graph_inputs(td["wheels_sd_m"], td["speed_m_s"], td["heading_error_rad"],
+                                    td["prev_steer_cmd_rad"], td["lateral_error_m"], td["progress_s_m"],
+                                    _reference_heading(td), desired,
                                     _params(td, "wheelbase_m"), _params(td, "track_front_m"),
                                     _params(td, "track_rear_m"), t_s, spec=spec, dtype=dtype)
     if preview_steps:
