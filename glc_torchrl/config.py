@@ -87,6 +87,7 @@ class MPCConfig(ControllerConfig):
     disturbance_tau_s: float = in_range(1.0, "(0, 1000]", "s")  # time constant of the offset estimate (0.5 s lost D2 laps; docs/design_record.md)
     disturbance_limit_rad: float = in_range(0.2, "[0, 1]", "rad")  # |estimated offset| at most this
     disturbance_max_lat_accel_m_s2: float = in_range(2.0, "(0, 1000]", "m/s^2")  # the estimate learns only below this
+    disturbance_max_steer_rate_rad_s: float = in_range(0.1, "(0, 1000]", "rad/s")  # ... and while the command changed at most this fast over the last two steps
 
 
 @dataclass

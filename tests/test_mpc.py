@@ -101,16 +101,21 @@ def test_straight_line_converges_from_an_offset():
     assert ctrl.stats()["solver_failures"] == 0
 
 
-@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic", "commonroad_mb"])
 def test_offset_free_mpc_removes_a_steering_offset(plant):
     """D1's mechanism (a steering offset on the action channel): the paper's MPC keeps a steady
-    lateral offset on a straight, the offset-free one estimates the offset and drives it out."""
+    lateral offset on a straight, the offset-free one estimates the offset and drives it out.
+    On the multi-body plant the yaw follows the wheels over about two steps; an estimate that
+    learned while the command moved read that lag as offset and fed the loop's oscillation until
+    it ran at the rate limit (0.90 m at the end of these 300 steps, the paper's MPC 0.069 m), which
+    the steady-command gate stops (0.0099 m). The paper's MPC is not rerun there (17 s a run)."""
     from envs.perturbations.steer_offset import SteerOffset
 
     params = make_perturbed_params(get_vehicle("tesla_model3"), [SteerOffset(offset_deg=2.5)], 1)
     track = long_straight_track()
     tail = {}
-    for model in ("none", "steer_offset"):
+    models = ("steer_offset",) if plant == "commonroad_mb" else ("none", "steer_offset")
+    for model in models:
         env = TrackEnv(track, build_reference(track), make_plant(plant), params, seed=0, start_s_m=20.0)
         policy, ctrl = _policy(make_mpc(solver=_fast_solver(), disturbance_model=model, disturbance_tau_s=1.0))
         ro = _rollout(env, policy, 300)
@@ -123,6 +128,9 @@ def test_offset_free_mpc_removes_a_steering_offset(plant):
             assert est == pytest.approx(math.radians(2.5), rel=0.05)
         else:
             assert ctrl.stats()["disturbance_rad"] is None
+    if plant == "commonroad_mb":
+        assert tail["steer_offset"] < 0.02
+        return
     assert tail["none"] > 0.02  # the paper's MPC: a steady offset (r_steer against the position cost)
     assert tail["steer_offset"] < 0.2 * tail["none"] and tail["steer_offset"] < 5e-3
 
@@ -150,6 +158,31 @@ def test_bad_disturbance_options_are_errors():
         MPCController(disturbance_model="lateral")
     with pytest.raises(ValueError, match="disturbance_tau_s"):
         MPCController(disturbance_model="steer_offset", disturbance_tau_s=0.0)
+    with pytest.raises(ValueError, match="disturbance_max_steer_rate_rad_s"):
+        MPCController(disturbance_model="steer_offset", disturbance_max_steer_rate_rad_s=-1.0)
+
+
+def test_offset_estimate_learns_only_while_the_command_is_steady():
+    """The yaw change is inverted through Eq. (1), a steady-state relation: the estimate moves only
+    after two steps whose command changed by at most disturbance_max_steer_rate_rad_s * t_s."""
+    ctrl = MPCController(solver=_fast_solver(), disturbance_model="steer_offset", disturbance_tau_s=1.0,
+                         disturbance_max_steer_rate_rad_s=0.1)
+    row = mpc_mod._RowState(solver=None)
+    v, wb, d_true, dt = 5.0, 3.0, 0.04, 0.1  # below the lateral-acceleration gate
+
+    def step(u_prev):  # the pose after a step driven with road-wheel angle u_prev + d_true (Eq. (1) at CW)
+        t = math.tan(u_prev + d_true)
+        theta = (row.last_pose[2] if row.last_pose is not None else 0.0) + v * dt / wb * t * math.cos(math.atan(t / 2))
+        ctrl.estimate_disturbance(row, np.array([0.0, 0.0, theta]), v, u_prev, wb)
+        row.last_pose, row.last_speed = np.array([0.0, 0.0, theta]), v
+        return row.disturbance_rad
+
+    step(0.0)
+    assert [step(u) for u in (0.0, 0.0)] == [0.0, pytest.approx(0.1 * d_true)]  # two steady commands before
+    before = row.disturbance_rad
+    assert step(0.03) == before  # a change of 0.03 rad in a step (0.3 rad/s): no update
+    assert step(0.03) == before  # the step before it still changed
+    assert step(0.035) > before  # 0.005 rad a step (0.05 rad/s), twice: learns again
 
 
 def test_circle_steady_state_and_heading_through_pi():

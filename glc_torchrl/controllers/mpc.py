@@ -40,10 +40,14 @@ state, so the inversion is exact for the kinematic model at constant speed):
     d_raw  = feedforward_steer(dtheta / (v_mean dt), L) - delta_prev
     d_hat <- d_hat + (dt / disturbance_tau_s) (d_raw - d_hat)
 
-on each step that qualifies: mean speed at least 1 m/s and lateral acceleration
+on each step that qualifies: mean speed at least 1 m/s; lateral acceleration
 ``v_mean |dtheta| / dt`` at most ``disturbance_max_lat_accel_m_s2`` (where the tyres slip, Eq. (1)'s
 inversion reads the slip as an offset: on low friction that estimate fed on itself and left the
-track); ``|d_hat|`` is clipped to ``disturbance_limit_rad``. The gain is the steady-state gain of a
+track); and a steady command, ``|delta_{k-1} - delta_{k-2}|`` and ``|delta_{k-2} - delta_{k-3}|`` at
+most ``disturbance_max_steer_rate_rad_s * dt`` (the inversion is a steady-state relation: the yaw
+follows the road wheels with the actuator's lag and the tyres' and the body's dynamics, over about
+two steps on ``commonroad_mb``, and a turning wheel read as an offset fed the MPC's own oscillation
+there until it grew to the rate limit under D1). ``|d_hat|`` is clipped to ``disturbance_limit_rad``. The gain is the steady-state gain of a
 Kalman filter for a random-walk ``d`` seen through white noise. (A diffuse prior, gain 1/n over the
 first steps, converged faster but read the plant's steering lag as offset and oscillated at the rate
 limit at the start of a D1 lap: docs/design_record.md.) The prediction rolls
@@ -296,6 +300,7 @@ class _RowState:
     disturbance_rad: float = 0.0  # d_hat, the estimated steering offset (disturbance_model="steer_offset")
     last_pose: np.ndarray | None = None  # pose and speed of the previous step, for the estimate
     last_speed: float = 0.0
+    past_cmds: tuple[float, ...] = ()  # the commands of the two steps before the last (oldest first)
 
 
 @dataclass
@@ -319,7 +324,7 @@ class MPCController(nn.Module):
                  speed_blend_tau_s: float = 1.0, reference_sampling: str = "arc_length",
                  disturbance_model: str = "none", disturbance_tau_s: float = 1.0,
                  disturbance_limit_rad: float = 0.2, disturbance_max_lat_accel_m_s2: float = 2.0,
-                 log_failures: int = 20):
+                 disturbance_max_steer_rate_rad_s: float = 0.1, log_failures: int = 20):
         super().__init__()
         if horizon < 2:
             raise ValueError(f"mpc: horizon must be >= 2, got {horizon}")
@@ -335,9 +340,10 @@ class MPCController(nn.Module):
         if disturbance_model not in DISTURBANCE_MODELS:
             raise ValueError(f"mpc: unknown disturbance_model {disturbance_model!r}; "
                              f"valid: {', '.join(DISTURBANCE_MODELS)}")
-        if not (disturbance_tau_s > 0 and disturbance_limit_rad >= 0 and disturbance_max_lat_accel_m_s2 > 0):
-            raise ValueError("mpc: disturbance_tau_s and disturbance_max_lat_accel_m_s2 must be > 0, "
-                             "disturbance_limit_rad >= 0")
+        if not (disturbance_tau_s > 0 and disturbance_limit_rad >= 0 and disturbance_max_lat_accel_m_s2 > 0
+                and disturbance_max_steer_rate_rad_s > 0):
+            raise ValueError("mpc: disturbance_tau_s, disturbance_max_lat_accel_m_s2 and "
+                             "disturbance_max_steer_rate_rad_s must be > 0, disturbance_limit_rad >= 0")
         check_solver(solver)
         self.p = int(horizon)
         self.dt_s = float(dt_s)
@@ -353,6 +359,7 @@ class MPCController(nn.Module):
         self.disturbance_tau_s = float(disturbance_tau_s)
         self.disturbance_limit_rad = float(disturbance_limit_rad)
         self.disturbance_max_lat_accel_m_s2 = float(disturbance_max_lat_accel_m_s2)
+        self.disturbance_max_steer_step_rad = float(disturbance_max_steer_rate_rad_s) * self.dt_s
         self._r_steer = float(r_steer)
         self.rollout = make_rollout(self.p, self.dt_s, integrator, substeps)
         p = self.p
@@ -432,7 +439,7 @@ class MPCController(nn.Module):
             row = self._row(i)
             if int(steps_np[i]) == 0:  # new episode: no previous solution to shift, no estimate
                 row.u_prev_sol, row.lam_x, row.lam_a, row.shifts_left = None, None, None, 0
-                row.disturbance_rad, row.last_pose = 0.0, None
+                row.disturbance_rad, row.last_pose, row.past_cmds = 0.0, None, ()
             elif self.disturbance_model == "steer_offset":
                 self.estimate_disturbance(row, pose_np[i], float(v_np[i]), float(prev_np[i]), float(wb_np[i]))
             out[i] = self.solve_row(row, pose_np[i], float(v_np[i]), float(prev_np[i]), ref_np[i], float(wb_np[i]))
@@ -443,8 +450,11 @@ class MPCController(nn.Module):
     def estimate_disturbance(self, row: _RowState, pose: np.ndarray, v: float, u_prev: float,
                              wheelbase_m: float) -> None:
         """Update ``row.disturbance_rad`` from the yaw change since the previous step (module doc)."""
+        past, row.past_cmds = row.past_cmds, (row.past_cmds + (u_prev,))[-2:]
         if row.last_pose is None or not (np.isfinite(pose).all() and math.isfinite(v) and math.isfinite(u_prev)):
             return
+        if len(past) < 2 or max(abs(u_prev - past[1]), abs(past[1] - past[0])) > self.disturbance_max_steer_step_rad:
+            return  # the wheels or the yaw still follow a change of the command
         v_mean = 0.5 * (v + row.last_speed)
         if v_mean < _ESTIMATE_MIN_SPEED_M_S:
             return
