@@ -45,13 +45,13 @@ on each step that qualifies: mean speed at least 1 m/s; lateral acceleration
 inversion reads the slip as an offset: on low friction that estimate fed on itself and left the
 track); and a steady command, ``|delta_{k-1} - delta_{k-2}|`` and ``|delta_{k-2} - delta_{k-3}|`` at
 most ``disturbance_max_steer_rate_rad_s * dt`` (the inversion is a steady-state relation: the yaw
-follows the road wheels with the actuator's lag and the tyres' and the body's dynamics, over about
-two steps on ``commonroad_mb``, and a turning wheel read as an offset fed the MPC's own oscillation
-there until it grew to the rate limit under D1). ``|d_hat|`` is clipped to ``disturbance_limit_rad``. The gain is the steady-state gain of a
-Kalman filter for a random-walk ``d`` seen through white noise. (A diffuse prior, gain 1/n over the
-first steps, converged faster but read the plant's steering lag as offset and oscillated at the rate
-limit at the start of a D1 lap: docs/design_record.md.) The prediction rolls
-out ``U + d_hat`` and the steering penalty is on the road-wheel angle ``U + d_hat``, so on a straight
+follows the road wheels over one to two steps, through the actuator's lag and the tyres' and the
+body's dynamics; on ``commonroad_mb`` a moving wheel read as offset fed the MPC's own ringing until
+it ran at the rate limit under D1). ``|d_hat|`` is clipped to ``disturbance_limit_rad``. The gain is
+the steady-state gain of a Kalman filter for a random-walk ``d`` seen through white noise. (A
+diffuse prior, gain 1/n over the first steps, converged faster but read the plant's steering lag as
+offset and oscillated at the rate limit at the start of a D1 lap: docs/design_record.md.) The
+prediction rolls out ``U + d_hat`` and the steering penalty is on the road-wheel angle ``U + d_hat``, so on a straight
 the optimum is ``U = -d_hat`` with no residual offset; bounds and the rate limit stay on the command.
 Under other mismatch (understeer on low friction) ``d_hat`` acts as slow integral action on the
 heading residual.
