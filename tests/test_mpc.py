@@ -18,6 +18,8 @@ from envs.track_env import LAP_COMPLETED, TrackEnv
 from glc_torchrl.controllers import make_pid
 from glc_torchrl.controllers import mpc as mpc_mod
 from glc_torchrl.controllers.mpc import MPCController, available_solvers, check_solver, make_mpc
+from glc_torchrl.models.bicycle import kinematic_bicycle_rhs
+from glc_torchrl.ops import MATH
 from glc_torchrl.reference import REF_HEADING, build_reference
 from glc_torchrl.tracks import Track, wrap_angle
 from glc_torchrl.vehicles import get_vehicle
@@ -170,9 +172,10 @@ def test_offset_estimate_learns_only_while_the_command_is_steady():
     row = mpc_mod._RowState(solver=None)
     v, wb, d_true, dt = 5.0, 3.0, 0.04, 0.1  # below the lateral-acceleration gate
 
-    def step(u_prev):  # the pose after a step driven with road-wheel angle u_prev + d_true (Eq. (1) at CW)
-        t = math.tan(u_prev + d_true)
-        theta = (row.last_pose[2] if row.last_pose is not None else 0.0) + v * dt / wb * t * math.cos(math.atan(t / 2))
+    def step(u_prev):  # the pose after a step driven with road-wheel angle u_prev + d_true (Eq. (1))
+        yaw_rate = kinematic_bicycle_rhs(0.0, 0.0, 0.0, v, u_prev + d_true, 0.0, 0.0, wb, 1.0, 0.0, 0.0, 0.0,
+                                         ops=MATH)[2]
+        theta = (row.last_pose[2] if row.last_pose is not None else 0.0) + yaw_rate * dt
         ctrl.estimate_disturbance(row, np.array([0.0, 0.0, theta]), v, u_prev, wb)
         row.last_pose, row.last_speed = np.array([0.0, 0.0, theta]), v
         return row.disturbance_rad

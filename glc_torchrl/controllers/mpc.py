@@ -51,8 +51,9 @@ it ran at the rate limit under D1). ``|d_hat|`` is clipped to ``disturbance_limi
 the steady-state gain of a Kalman filter for a random-walk ``d`` seen through white noise. (A
 diffuse prior, gain 1/n over the first steps, converged faster but read the plant's steering lag as
 offset and oscillated at the rate limit at the start of a D1 lap: docs/design_record.md.) The
-prediction rolls out ``U + d_hat`` and the steering penalty is on the road-wheel angle ``U + d_hat``, so on a straight
-the optimum is ``U = -d_hat`` with no residual offset; bounds and the rate limit stay on the command.
+prediction rolls out ``U + d_hat`` and the steering penalty is on the road-wheel angle ``U + d_hat``,
+so on a straight the optimum is ``U = -d_hat`` with no residual offset; bounds and the rate limit
+stay on the command.
 Under other mismatch (understeer on low friction) ``d_hat`` acts as slow integral action on the
 heading residual.
 
