@@ -36,7 +36,7 @@ from envs.builders import make_env, make_perturbed_params, make_plant, make_poli
 from envs.perturbations import from_config, label_of  # noqa: E402
 from envs.run_checks import check_run_config, group_list_errors  # noqa: E402
 from envs.track_env import TERMINATION_REASONS, true_values  # noqa: E402
-from glc_torchrl.allocator import keep_freed_memory  # noqa: E402
+from glc_torchrl.allocator import FrozenHeap, keep_freed_memory  # noqa: E402
 from glc_torchrl.controllers import TimedModule  # noqa: E402
 from glc_torchrl.metrics import percentiles_ms, run_metrics  # noqa: E402
 from glc_torchrl.validation import ConfigValueError  # noqa: E402
@@ -130,11 +130,14 @@ def run(cfg: DictConfig, out_dir: str | os.PathLike) -> dict:
     loop_s = {"update": 0.0, "record": 0.0, "first_policy_call": len(policy.times_s)}
     env_compile_before_s = env.compile_s  # the env's compiling in the loop is reported apart
     t_start = time.perf_counter()
-    with _SignalGuard() as guard:
+    with _SignalGuard() as guard, FrozenHeap() as heap:
         try:
             try:
                 with _progress(cfg, max(r.lap_waypoints for r in world.references), len(world.cells)) as bar:
                     for batch in collector:
+                        # after the first batch (the env's and the learners' compiling, the Collector's
+                        # set-up): what is alive now leaves the cyclic GC's full scans for the lap
+                        heap.freeze()
                         t0 = time.perf_counter()
                         for learner in learners:  # the GVM then the GLC learn from this transition
                             learner.online_update(batch)

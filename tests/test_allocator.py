@@ -1,10 +1,12 @@
+import gc
 import platform
 import subprocess
 import sys
+import weakref
 
 import pytest
 
-from glc_torchrl.allocator import keep_freed_memory
+from glc_torchrl.allocator import FrozenHeap, keep_freed_memory
 
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
@@ -42,3 +44,38 @@ def test_freed_blocks_stay_mapped_for_the_next_step():
     returned, kept = _faults("default"), _faults("keep")
     assert returned > 10_000, f"default glibc: {returned} page faults in the second step (the check needs them)"
     assert kept < returned / 4, f"kept: {kept} page faults in the second step, default {returned}"
+
+
+class _Node:
+    def __init__(self):
+        self.other = None
+
+
+def _cycle() -> "weakref.ref":
+    a, b = _Node(), _Node()
+    a.other, b.other = b, a  # a reference cycle: only the cyclic GC frees it
+    return weakref.ref(a)
+
+
+def test_a_frozen_heap_leaves_what_was_alive_out_of_the_gc_and_gives_it_back():
+    gc.collect()
+    assert gc.get_freeze_count() == 0
+    with FrozenHeap() as heap:
+        assert gc.get_freeze_count() == 0  # nothing frozen before freeze()
+        before = _cycle()  # unreachable garbage alive at freeze(): frozen with the rest
+        heap.freeze()
+        frozen = gc.get_freeze_count()
+        assert frozen > 0 and heap.frozen
+        heap.freeze()  # once: a second call changes nothing
+        assert gc.get_freeze_count() == frozen
+        after = _cycle()  # garbage made later is collected as usual
+        gc.collect()
+        assert after() is None
+        assert before() is not None
+        with FrozenHeap() as inner:  # inside a frozen heap: it neither freezes nor unfreezes
+            inner.freeze()
+            assert not inner.frozen
+        assert gc.get_freeze_count() == frozen
+    assert gc.get_freeze_count() == 0 and not heap.frozen
+    gc.collect()
+    assert before() is None  # back in the GC's view: collected

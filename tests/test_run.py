@@ -1,5 +1,6 @@
 """End to end: launch/run.py as a function and as the user's command line."""
 
+import gc
 import json
 import os
 import subprocess
@@ -30,6 +31,7 @@ def test_run_writes_results_trace_and_mcap(tmp_path, tracks_dir):
 
     cfg = _cfg(["track=kyalami", "perturb=D1", "run.max_steps=120", "run.progress=false"])
     res = run(cfg, tmp_path)
+    assert gc.get_freeze_count() == 0  # the lap's frozen heap (glc_torchrl/allocator.py) given back
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert RESULT_KEYS <= set(on_disk)
     assert on_disk["steps"] == 120 and on_disk["terminated_reason"] == "max_steps"
