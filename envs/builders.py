@@ -195,6 +195,12 @@ def glc_checkpoint_path(cfg, nominal_params: TensorDictBase, plant_name: str, dt
     c = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
     key = {k: v for k, v in c.items() if k not in ("checkpoint", "online", "compile", "lr_glc", "lr_gvm", "gvm_epsilon_m",
                                                      "speed", "name", *VARIANT_FIELDS)}
+    # stage 4 (the deployment loop on the plant) learns at the online rates; off, the key (and the
+    # file) is the one from before the stage existed
+    if int(key.get("pretrain_plant_steps") or 0) > 0:
+        key["online_rates"] = [float(c["lr_gvm"]), float(c["lr_glc"]), float(c.get("gvm_epsilon_m") or 0.0)]
+    else:
+        key.pop("pretrain_plant_steps", None)
     # the RESOLVED variant settings: a changed preset (GLC_VARIANTS) must not load an old file
     resolved = resolve_variant(c["variant"], **{k: c.get(k) for k in VARIANT_FIELDS})
     key["resolved"] = {k: x for k, x in resolved.items()

@@ -18,9 +18,12 @@ circuits only (never an evaluation track), at the vehicle's nominal parameters.
    (``envs.plants.gvm.GVMPlant``: X_k is the GVM's own X_hat_k) on a second procedural circuit;
    the GLC drives it and learns online (the deployment loop with the GVM frozen). A car that
    leaves the circuit is reset and the learning goes on.
+4. **The deployment loop on the plant (ours, ``pretrain_plant_steps``; off by default).** The GLC
+   drives the plant itself on a third procedural circuit and the GVM and the GLC learn online at the
+   deployment rates, as they will on the scored laps: the online learning the method relies on,
+   spent on a circuit nobody scores before the first lap that is.
 
-``pretrain_learner`` runs the three stages and returns their figures (reported by
-``launch/pretrain.py``).
+``pretrain_learner`` runs the stages and returns their figures (reported by ``launch/pretrain.py``).
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ from glc_torchrl.reference import build_reference
 from glc_torchrl.tracks import generate_procedural_track
 
 __all__ = ["record_excitation", "record_dither", "stack_streams", "fit_gvm", "finetune_gvm",
-           "pretrain_glc_closed_loop", "pretrain_learner"]
+           "pretrain_glc_closed_loop", "pretrain_on_plant", "pretrain_learner"]
 
 
 def _env(track_seed: int, plant: Plant, params: TensorDictBase, dt_s: float, seed: int, max_steps: int) -> TrackEnv:
@@ -141,22 +144,14 @@ def finetune_gvm(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDic
              "finetune_prior_position_rmse_m": float(m["prior_position_rmse_m"][e])} for e, x in enumerate(laps)]
 
 
-def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
-                             track_seed: int, lr_glc: float, seed: int = 0) -> list[dict[str, float]]:
-    """Each learner's GLC drives its own GVM (``GVMPlant``, the GVMs as they are now; E learners:
-    E rows) on procedural circuit ``track_seed`` for ``steps`` steps and learns online after every
-    step, a fresh Adam at ``lr_glc`` (GVM frozen). Returns per learner the resets (cars that left
-    the circuit), the laps completed and the max / RMS lateral error (m) of its drive."""
+def _drive_online(learner: OnlineGLCLearner, env: TrackEnv, steps: int, *, train_gvm: bool) -> list[dict[str, float]]:
+    """The GLC (its learner's E rows) drives ``env`` for ``steps`` steps and the learner updates after
+    every step (the GVM too where ``train_gvm``); a car that leaves the circuit is reset and the
+    learning goes on. Per learner: the resets, the laps completed and the max / RMS lateral error (m)."""
     E = learner.E
-    if steps <= 0:
-        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
-    gvms = learner.gvm if E == 1 else [learner.network("gvm", e) for e in range(E)]
-    rows = params if E == 1 else params[:1].expand(E).clone()
-    env = _env(track_seed, GVMPlant(gvms), rows, dt_s, seed, max_steps=int(steps) + 1)
-    policy = compose(make_glc_policy(learner), make_pid(dt_s=dt_s))
-    train_gvm = learner.train_gvm
-    learner.train_gvm = False
-    learner.reset_optimizer("glc", float(lr_glc))
+    policy = compose(make_glc_policy(learner), make_pid(dt_s=env.dt_s))
+    was = learner.train_gvm
+    learner.train_gvm = bool(train_gvm)
     resets, laps = np.zeros(E, dtype=int), np.zeros(E, dtype=int)
     d_all: list[np.ndarray] = []
     try:
@@ -173,21 +168,56 @@ def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, 
                 resets += done & ~lap
             td = nxt
     finally:
-        learner.train_gvm = train_gvm
+        learner.train_gvm = was
     d = np.stack(d_all)  # [steps, E]
     return [{"steps": int(steps), "resets": int(resets[e]), "laps": int(laps[e]),
              "max_lateral_error_m": float(d[:, e].max()), "rmse_m": float(np.sqrt(np.mean(d[:, e] ** 2)))}
             for e in range(E)]
 
 
+def _rows(params: TensorDictBase, E: int) -> TensorDictBase:
+    return params if E == 1 else params[:1].expand(E).clone()
+
+
+def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
+                             track_seed: int, lr_glc: float, seed: int = 0) -> list[dict[str, float]]:
+    """Each learner's GLC drives its own GVM (``GVMPlant``, the GVMs as they are now; E learners:
+    E rows) on procedural circuit ``track_seed`` for ``steps`` steps and learns online after every
+    step, a fresh Adam at ``lr_glc`` (GVM frozen). Returns per learner the resets (cars that left
+    the circuit), the laps completed and the max / RMS lateral error (m) of its drive."""
+    E = learner.E
+    if steps <= 0:
+        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
+    gvms = learner.gvm if E == 1 else [learner.network("gvm", e) for e in range(E)]
+    env = _env(track_seed, GVMPlant(gvms), _rows(params, E), dt_s, seed, max_steps=int(steps) + 1)
+    learner.reset_optimizer("glc", float(lr_glc))
+    return _drive_online(learner, env, steps, train_gvm=False)
+
+
+def pretrain_on_plant(learner: OnlineGLCLearner, plant: Plant, params: TensorDictBase, dt_s: float, steps: int, *,
+                      track_seed: int, lr_gvm: float, lr_glc: float, seed: int = 0) -> list[dict[str, float]]:
+    """Stage 4 (ours): the deployment loop on a procedural circuit before any scored lap. Each
+    learner's GLC drives ``plant`` (E rows, nominal ``params``) on circuit ``track_seed`` for
+    ``steps`` steps, and the GVM and the GLC learn online after every step with fresh Adams at the
+    deployment rates ``lr_gvm`` / ``lr_glc``. Returns what ``pretrain_glc_closed_loop`` returns."""
+    E = learner.E
+    if steps <= 0:
+        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
+    env = _env(track_seed, plant, _rows(params, E), dt_s, seed, max_steps=int(steps) + 1)
+    learner.reset_optimizer("gvm", float(lr_gvm))
+    learner.reset_optimizer("glc", float(lr_glc))
+    return _drive_online(learner, env, steps, train_gvm=True)
+
+
 def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: TensorDictBase, dt_s: float,
                      seeds: list[int] | None = None) -> dict[str, float] | list[dict[str, float]]:
-    """The three stages of the module doc with the settings of ``controller=glc`` (``cfg``);
+    """The stages of the module doc with the settings of ``controller=glc`` (``cfg``);
     ``params`` [1] nominal. Returns their figures (GVM one-step RMSE vs the prior on the stream).
 
     ``seeds``: E learners pre-trained in one process, learner e as a single learner of
     ``controller.seed = seeds[e]`` would be (its data, its minibatch draws; its initial weights are
-    the caller's), batched; returns one dict per learner. Without it, one learner of ``cfg.seed``."""
+    the caller's), batched; returns one dict per learner. Without it, one learner of ``cfg.seed``.
+    ``cfg.pretrain_plant_steps`` > 0 adds stage 4 (``plant_drive_*`` figures); absent or 0, none."""
     t0 = time.perf_counter()
     single = seeds is None
     seeds = [int(cfg.seed)] if single else [int(x) for x in seeds]
@@ -220,9 +250,16 @@ def pretrain_learner(learner: OnlineGLCLearner, cfg, plant: Plant, params: Tenso
     cl = pretrain_glc_closed_loop(learner, params, dt_s, int(cfg.pretrain_closed_loop_steps),
                                   track_seed=track_seed + 1, lr_glc=float(cfg.pretrain_closed_loop_lr_glc),
                                   seed=seeds[0])
+    plant_steps = int(getattr(cfg, "pretrain_plant_steps", 0) or 0)
+    drive = None
+    if plant_steps > 0:  # stage 4
+        drive = pretrain_on_plant(learner, plant, params, dt_s, plant_steps, track_seed=track_seed + 2,
+                                  lr_gvm=float(cfg.lr_gvm), lr_glc=float(cfg.lr_glc), seed=seeds[0])
     wall_s = time.perf_counter() - t0
     for e, out in enumerate(outs):
         out.update({f"closed_loop_{k}": v for k, v in cl[e].items()})
+        if drive is not None:
+            out.update({f"plant_drive_{k}": v for k, v in drive[e].items()})
         out["wall_s"] = wall_s
         if not single:
             out.update(seed=seeds[e], batched_seeds=list(seeds))

@@ -221,6 +221,10 @@ class GLCConfig(ControllerConfig):
     pretrain_lr_glc: float = in_range(1e-3, "[0, 1]")
     pretrain_closed_loop_steps: int = in_range(1500, "[0, 10000000]")  # the paper's: the GLC drives the GVM and learns online
     pretrain_closed_loop_lr_glc: float = in_range(1e-5, "[0, 1]")  # the online rate; 1e-4 left the circuit 38 times in 1500 steps
+    # then the deployment loop before any scored lap (ours): the GLC drives the run's plant on procedural
+    # circuit pretrain_track_seed + 2 for this many steps, the GVM and the GLC learning online at lr_gvm /
+    # lr_glc (envs/pretraining.py: pretrain_on_plant); 0 = off (the paper)
+    pretrain_plant_steps: int = in_range(0, "[0, 10000000]")
 
 
 #: controller name -> schema; later issues add theirs here.

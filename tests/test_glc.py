@@ -425,6 +425,14 @@ def test_auto_checkpoint_is_per_setting_and_made_on_first_use(tmp_path, tracks_d
                                nominal, "dynamic", 0.1, "tesla_model3") == p
     assert glc_checkpoint_path(_glc_cfg(["controller.steer_filter_s=0"]).controller, nominal, "dynamic", 0.1,
                                "tesla_model3") == p
+    assert glc_checkpoint_path(_glc_cfg(["controller.pretrain_plant_steps=0"]).controller, nominal, "dynamic", 0.1,
+                               "tesla_model3") == p
+    # the deployment loop on the plant (stage 4) learns at the online rates: then they are part of the key
+    drive = glc_checkpoint_path(_glc_cfg(["controller.pretrain_plant_steps=50"]).controller, nominal, "dynamic",
+                                0.1, "tesla_model3")
+    assert drive != p and drive != glc_checkpoint_path(
+        _glc_cfg(["controller.pretrain_plant_steps=50", "controller.lr_glc=1e-3"]).controller, nominal, "dynamic",
+        0.1, "tesla_model3")
     with pytest.raises(ValueError, match="unknown feedforward 'preview'"):
         run(_glc_cfg(["controller.feedforward=preview"]), tmp_path / "ff")
     prius = make_params(get_vehicle("toyota_prius"), 1, dtype=torch.float64)

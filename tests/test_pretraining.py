@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 from envs.builders import make_perturbed_params
 from envs.plants import make_plant
 from envs.plants.gvm import GVMPlant
-from envs.pretraining import fit_gvm, pretrain_glc_closed_loop, record_dither, record_excitation
+from envs.pretraining import fit_gvm, pretrain_glc_closed_loop, pretrain_on_plant, record_dither, record_excitation
 from envs.track_env import TrackEnv
 from glc_torchrl.controllers.excitation import SHAPES, ExcitationDrive, excitation_schedule
 from glc_torchrl.controllers.glc import GLC_VARIANTS, GraphLateralController, OnlineGLCLearner
@@ -200,3 +200,35 @@ def test_seeds_pretrained_in_one_batched_learner_are_the_single_seed_learners(st
     one = batched.rows([1])
     assert one.E == 1 and torch.equal(one.weights["glc"][0], batched.weights["glc"][1])
     assert torch.equal(one.optimizers["glc"].state["exp_avg"][0], batched.optimizers["glc"].state["exp_avg"][1])
+
+
+def test_the_deployment_loop_on_the_plant_trains_both_networks_and_is_off_at_zero_steps(stadium_track, monkeypatch):
+    """Stage 4 (``pretrain_on_plant``): the GLC drives the plant and both networks learn at the
+    given rates, the learner's ``train_gvm`` restored after; 0 steps changes nothing. In
+    ``pretrain_learner`` it runs only where ``pretrain_plant_steps`` > 0 (its figures
+    ``plant_drive_*``)."""
+    from types import SimpleNamespace
+
+    import envs.pretraining as pre
+
+    monkeypatch.setattr(pre, "generate_procedural_track", lambda seed: stadium_track)
+    plant = make_plant("kinematic")
+    learner = _learner(0)
+    before = {n: learner.weights[n].clone() for n in ("gvm", "glc")}
+    assert pretrain_on_plant(learner, plant, _params(), DT, 0, track_seed=3, lr_gvm=1e-3, lr_glc=1e-3)[0]["steps"] == 0
+    assert all(torch.equal(learner.weights[n], before[n]) for n in before)
+    learner.train_gvm = False  # the stage trains the GVM whatever the flag, and restores it
+    stats = pretrain_on_plant(learner, plant, _params(), DT, 30, track_seed=3, lr_gvm=1e-3, lr_glc=1e-3)
+    assert learner.train_gvm is False
+    # an untrained GLC may leave the circuit: reset, and the learning goes on
+    assert stats[0]["steps"] == 30 and stats[0]["resets"] >= 0 and np.isfinite(stats[0]["max_lateral_error_m"])
+    assert all(not torch.equal(learner.weights[n], before[n]) for n in before)
+
+    base = dict(seed=0, pretrain_track_seed=1, pretrain_steps=40, pretrain_dither_steps=30, pretrain_gvm_steps=2,
+                pretrain_gvm_batch=16, pretrain_lr_gvm=1e-3, pretrain_finetune_dither_steps=20,
+                pretrain_finetune_gvm_steps=1, pretrain_finetune_lr_gvm=3e-4, pretrain_glc_steps=1, pretrain_lr_glc=1e-3,
+                pretrain_closed_loop_steps=5, pretrain_closed_loop_lr_glc=1e-5, lr_gvm=1e-5, lr_glc=1e-5)
+    off = pre.pretrain_learner(_learner(0), SimpleNamespace(**base, pretrain_plant_steps=0), plant, _params(), DT)
+    assert not any(k.startswith("plant_drive_") for k in off)
+    on = pre.pretrain_learner(_learner(0), SimpleNamespace(**base, pretrain_plant_steps=12), plant, _params(), DT)
+    assert on["plant_drive_steps"] == 12 and on["plant_drive_max_lateral_error_m"] is not None

@@ -32,7 +32,7 @@ online: true
 compile: null          # compiled online step (torch.compile): null = wherever a C++ compiler is found; true | false
 seed: 0
 checkpoint: auto       # auto: per-vehicle file in $GLC_CACHE_DIR/checkpoints, made on first use | none | a path
-# pre-training (envs/pretraining.py) on procedural circuits pretrain_track_seed and +1
+# pre-training (envs/pretraining.py) on procedural circuits pretrain_track_seed, +1 (and +2)
 pretrain_track_seed: 1
 pretrain_steps: 3000            # excitation drive (steps, sines, chirps, holds across speeds): GVM data
 pretrain_dither_steps: 600      # dithered Stanley: GVM data and the GLC warm start
@@ -46,6 +46,7 @@ pretrain_glc_steps: 200         # GLC warm start on the recorded dither states (
 pretrain_lr_glc: 1.0e-3
 pretrain_closed_loop_steps: 1500  # the paper's GLC pre-training: the GLC drives the GVM, learning online
 pretrain_closed_loop_lr_glc: 1.0e-5  # the online rate; 1e-4 left the circuit 38 times in 1500 steps
+pretrain_plant_steps: 0         # then the deployment loop on the plant, procedural circuit +2 (ours); 0 = off
 speed:
   kp: 0.5
   ki: 0.1
