@@ -179,6 +179,10 @@ def _rows(params: TensorDictBase, E: int) -> TensorDictBase:
     return params if E == 1 else params[:1].expand(E).clone()
 
 
+def _no_drive(E: int) -> list[dict]:
+    return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None} for _ in range(E)]
+
+
 def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, dt_s: float, steps: int, *,
                              track_seed: int, lr_glc: float, seed: int = 0) -> list[dict[str, float]]:
     """Each learner's GLC drives its own GVM (``GVMPlant``, the GVMs as they are now; E learners:
@@ -187,7 +191,7 @@ def pretrain_glc_closed_loop(learner: OnlineGLCLearner, params: TensorDictBase, 
     the circuit), the laps completed and the max / RMS lateral error (m) of its drive."""
     E = learner.E
     if steps <= 0:
-        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
+        return _no_drive(E)
     gvms = learner.gvm if E == 1 else [learner.network("gvm", e) for e in range(E)]
     env = _env(track_seed, GVMPlant(gvms), _rows(params, E), dt_s, seed, max_steps=int(steps) + 1)
     learner.reset_optimizer("glc", float(lr_glc))
@@ -202,7 +206,7 @@ def pretrain_on_plant(learner: OnlineGLCLearner, plant: Plant, params: TensorDic
     deployment rates ``lr_gvm`` / ``lr_glc``. Returns what ``pretrain_glc_closed_loop`` returns."""
     E = learner.E
     if steps <= 0:
-        return [{"steps": 0, "resets": 0, "laps": 0, "max_lateral_error_m": None, "rmse_m": None}] * E
+        return _no_drive(E)
     env = _env(track_seed, plant, _rows(params, E), dt_s, seed, max_steps=int(steps) + 1)
     learner.reset_optimizer("gvm", float(lr_gvm))
     learner.reset_optimizer("glc", float(lr_glc))
