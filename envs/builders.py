@@ -157,6 +157,7 @@ def _make_mpc_lateral(cfg, env: TrackEnv, **_) -> TensorDictModuleBase:
         disturbance_model=cfg.disturbance_model, disturbance_tau_s=cfg.disturbance_tau_s,
         disturbance_limit_rad=cfg.disturbance_limit_rad, disturbance_max_lat_accel_m_s2=cfg.disturbance_max_lat_accel_m_s2,
         disturbance_max_steer_rate_rad_s=cfg.disturbance_max_steer_rate_rad_s,
+        disturbance_command_steps=cfg.disturbance_command_steps,
     )
 
 

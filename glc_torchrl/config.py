@@ -88,6 +88,7 @@ class MPCConfig(ControllerConfig):
     disturbance_limit_rad: float = in_range(0.2, "[0, 1]", "rad")  # |estimated offset| at most this
     disturbance_max_lat_accel_m_s2: float = in_range(2.0, "(0, 1000]", "m/s^2")  # the estimate learns only below this
     disturbance_max_steer_rate_rad_s: float = in_range(0.1, "(0, 1000]", "rad/s")  # ... and while the command changed at most this fast over the last two steps
+    disturbance_command_steps: int = in_range(2, "[1, 20]")  # the yaw change is compared with the mean command of this many last steps
 
 
 @dataclass

@@ -110,7 +110,9 @@ def test_offset_free_mpc_removes_a_steering_offset(plant):
     On the multi-body plant the yaw follows the wheels over about two steps; an estimate that
     learned while the command moved read that lag as offset and fed the loop's oscillation until
     it ran at the rate limit (0.90 m at the end of these 300 steps, the paper's MPC 0.069 m), which
-    the steady-command gate stops (0.0099 m). The paper's MPC is not rerun there (17 s a run)."""
+    the steady-command gate stops (0.0099 m); compared with the last command alone the estimate then
+    still kept a slow cycle going, which the mean of the last three commands removes (0.0022 m). The
+    paper's MPC is not rerun there (17 s a run)."""
     from envs.perturbations.steer_offset import SteerOffset
 
     params = make_perturbed_params(get_vehicle("tesla_model3"), [SteerOffset(offset_deg=2.5)], 1)
@@ -131,7 +133,10 @@ def test_offset_free_mpc_removes_a_steering_offset(plant):
         else:
             assert ctrl.stats()["disturbance_rad"] is None
     if plant == "commonroad_mb":
-        assert tail["steer_offset"] < 0.02
+        assert tail["steer_offset"] < 0.005
+        # no limit cycle: compared with the last command alone (disturbance_command_steps=1) the
+        # estimate read the yaw's lag as offset and the command swung over 0.024 rad here
+        assert np.ptp(ro["steer_cmd_rad"][0].numpy()[-100:]) < 0.01
         return
     assert tail["none"] > 0.02  # the paper's MPC: a steady offset (r_steer against the position cost)
     assert tail["steer_offset"] < 0.2 * tail["none"] and tail["steer_offset"] < 5e-3
@@ -186,6 +191,36 @@ def test_offset_estimate_learns_only_while_the_command_is_steady():
     assert step(0.03) == before  # a change of 0.03 rad in a step (0.3 rad/s): no update
     assert step(0.03) == before  # the step before it still changed
     assert step(0.035) > before  # 0.005 rad a step (0.05 rad/s), twice: learns again
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_offset_estimate_compares_the_yaw_with_the_commands_it_answers(steps):
+    """A yaw that answers the mean of the last three commands (the multi-body plant's lag, roughly)
+    plus an offset, under a command that swings inside the steady-command gate: compared with the
+    mean of the last three commands the estimate settles on the offset; compared with the last one
+    alone (disturbance_command_steps=1, the estimator before) it reads the lag as offset and swings
+    with the command."""
+    ctrl = MPCController(solver=_fast_solver(), disturbance_model="steer_offset", disturbance_tau_s=0.3,
+                         disturbance_command_steps=steps)
+    row = mpc_mod._RowState(solver=None)
+    v, wb, d_true, dt = 5.0, 3.0, 0.04, 0.1
+    cmds = [0.008 * math.sin(2.0 * math.pi * k / 8.0) for k in range(200)]  # <= 0.0063 rad a step
+    theta, estimates = 0.0, []
+    for k in range(3, len(cmds)):
+        lagged = sum(cmds[k - 2:k + 1]) / 3.0  # the road wheels' angle the yaw answers in step k
+        yaw_rate = kinematic_bicycle_rhs(0.0, 0.0, 0.0, v, lagged + d_true, 0.0, 0.0, wb, 1.0, 0.0, 0.0, 0.0,
+                                         ops=MATH)[2]
+        theta += yaw_rate * dt
+        ctrl.estimate_disturbance(row, np.array([0.0, 0.0, theta]), v, cmds[k], wb)
+        row.last_pose, row.last_speed = np.array([0.0, 0.0, theta]), v
+        estimates.append(row.disturbance_rad)
+    tail = np.array(estimates[-80:])
+    if steps == 3:
+        assert np.abs(tail - d_true).max() < 1e-9
+    else:
+        assert np.ptp(tail) > 0.003  # the lag read as offset: the estimate swings with the command
+    with pytest.raises(ValueError, match="disturbance_command_steps"):
+        MPCController(disturbance_model="steer_offset", disturbance_command_steps=0)
 
 
 def test_circle_steady_state_and_heading_through_pi():

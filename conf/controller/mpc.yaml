@@ -24,6 +24,7 @@ disturbance_tau_s: 1.0       # time constant of the steering-offset estimate (ch
 disturbance_limit_rad: 0.2   # |estimate| <= this
 disturbance_max_lat_accel_m_s2: 2.0  # the estimate learns only below this lateral acceleration (no slip)
 disturbance_max_steer_rate_rad_s: 0.1  # ... and only while the command is steady (the yaw lags the wheels)
+disturbance_command_steps: 2  # the yaw change is compared with the mean command of the last this many steps (the yaw lags)
 speed:
   kp: 0.5
   ki: 0.1

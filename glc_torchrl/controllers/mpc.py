@@ -37,10 +37,17 @@ command plus an unknown constant ``d``, which is D1's mechanism); ``d`` is estim
 measured yaw change over the last step, inverted through Eq. (1) (its yaw rate does not depend on the
 state, so the inversion is exact for the kinematic model at constant speed):
 
-    d_raw  = feedforward_steer(dtheta / (v_mean dt), L) - delta_prev
+    d_raw  = feedforward_steer(dtheta / (v_mean dt), L) - mean(delta_{k-1}, ..., delta_{k-N})
     d_hat <- d_hat + (dt / disturbance_tau_s) (d_raw - d_hat)
 
-on each step that qualifies: mean speed at least 1 m/s; lateral acceleration
+with N = ``disturbance_command_steps`` (2): the yaw change of a step answers the commands of the
+last steps, not only the last one (the actuator's lag and the tyres' and the body's dynamics), so it
+is compared with their mean. With N = 1 the residual is that lag while the command moves: on
+``commonroad_mb`` (yaw weights about 0.31 / 0.22 / 0.53 on the last three commands) it is in phase
+with the command's swing, and the estimate kept a slow limit cycle going on the straights (+-0.008
+rad of command on a 600 m straight without perturbation, the paper's MPC +-0.002; N = 2 +-0.002).
+N = 2 was chosen on procedural circuits (docs/design_record.md). The estimate is updated on each
+step that qualifies: mean speed at least 1 m/s; lateral acceleration
 ``v_mean |dtheta| / dt`` at most ``disturbance_max_lat_accel_m_s2`` (where the tyres slip, Eq. (1)'s
 inversion reads the slip as an offset: on low friction that estimate fed on itself and left the
 track); and a steady command, ``|delta_{k-1} - delta_{k-2}|`` and ``|delta_{k-2} - delta_{k-3}|`` at
@@ -301,7 +308,7 @@ class _RowState:
     disturbance_rad: float = 0.0  # d_hat, the estimated steering offset (disturbance_model="steer_offset")
     last_pose: np.ndarray | None = None  # pose and speed of the previous step, for the estimate
     last_speed: float = 0.0
-    past_cmds: tuple[float, ...] = ()  # the commands of the two steps before the last (oldest first)
+    past_cmds: tuple[float, ...] = ()  # the commands of the steps before the last (oldest first)
 
 
 @dataclass
@@ -325,7 +332,8 @@ class MPCController(nn.Module):
                  speed_blend_tau_s: float = 1.0, reference_sampling: str = "arc_length",
                  disturbance_model: str = "none", disturbance_tau_s: float = 1.0,
                  disturbance_limit_rad: float = 0.2, disturbance_max_lat_accel_m_s2: float = 2.0,
-                 disturbance_max_steer_rate_rad_s: float = 0.1, log_failures: int = 20):
+                 disturbance_max_steer_rate_rad_s: float = 0.1, disturbance_command_steps: int = 2,
+                 log_failures: int = 20):
         super().__init__()
         if horizon < 2:
             raise ValueError(f"mpc: horizon must be >= 2, got {horizon}")
@@ -345,6 +353,8 @@ class MPCController(nn.Module):
                 and disturbance_max_steer_rate_rad_s > 0):
             raise ValueError("mpc: disturbance_tau_s, disturbance_max_lat_accel_m_s2 and "
                              "disturbance_max_steer_rate_rad_s must be > 0, disturbance_limit_rad >= 0")
+        if int(disturbance_command_steps) != disturbance_command_steps or disturbance_command_steps < 1:
+            raise ValueError(f"mpc: disturbance_command_steps must be an integer >= 1, got {disturbance_command_steps!r}")
         check_solver(solver)
         self.p = int(horizon)
         self.dt_s = float(dt_s)
@@ -361,6 +371,9 @@ class MPCController(nn.Module):
         self.disturbance_limit_rad = float(disturbance_limit_rad)
         self.disturbance_max_lat_accel_m_s2 = float(disturbance_max_lat_accel_m_s2)
         self.disturbance_max_steer_step_rad = float(disturbance_max_steer_rate_rad_s) * self.dt_s
+        self.disturbance_command_steps = int(disturbance_command_steps)
+        # the steady-command gate reads the two commands before the last; the comparison N - 1
+        self._past_cmds_kept = max(2, self.disturbance_command_steps - 1)
         self._r_steer = float(r_steer)
         self.rollout = make_rollout(self.p, self.dt_s, integrator, substeps)
         p = self.p
@@ -451,10 +464,12 @@ class MPCController(nn.Module):
     def estimate_disturbance(self, row: _RowState, pose: np.ndarray, v: float, u_prev: float,
                              wheelbase_m: float) -> None:
         """Update ``row.disturbance_rad`` from the yaw change since the previous step (module doc)."""
-        past, row.past_cmds = row.past_cmds, (row.past_cmds + (u_prev,))[-2:]
+        past, row.past_cmds = row.past_cmds, (row.past_cmds + (u_prev,))[-self._past_cmds_kept:]
         if row.last_pose is None or not (np.isfinite(pose).all() and math.isfinite(v) and math.isfinite(u_prev)):
             return
-        if len(past) < 2 or max(abs(u_prev - past[1]), abs(past[1] - past[0])) > self.disturbance_max_steer_step_rad:
+        n_before = self.disturbance_command_steps - 1
+        if len(past) < max(2, n_before) or max(abs(u_prev - past[-1]), abs(past[-1] - past[-2])) \
+                > self.disturbance_max_steer_step_rad:
             return  # the wheels or the yaw still follow a change of the command
         v_mean = 0.5 * (v + row.last_speed)
         if v_mean < _ESTIMATE_MIN_SPEED_M_S:
@@ -463,8 +478,9 @@ class MPCController(nn.Module):
         if v_mean * abs(dtheta) / self.dt_s > self.disturbance_max_lat_accel_m_s2:
             return
         steer_seen = float(feedforward_steer(np.asarray(dtheta / (v_mean * self.dt_s)), wheelbase_m))
+        steer_cmd = (u_prev + sum(past[len(past) - n_before:])) / (n_before + 1)  # the commands it answers
         gain = min(1.0, self.dt_s / self.disturbance_tau_s)
-        d = row.disturbance_rad + gain * (steer_seen - u_prev - row.disturbance_rad)
+        d = row.disturbance_rad + gain * (steer_seen - steer_cmd - row.disturbance_rad)
         row.disturbance_rad = float(np.clip(d, -self.disturbance_limit_rad, self.disturbance_limit_rad))
 
     def disturbances(self) -> list[float]:
