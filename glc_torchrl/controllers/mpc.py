@@ -372,7 +372,8 @@ class MPCController(nn.Module):
         self.disturbance_max_lat_accel_m_s2 = float(disturbance_max_lat_accel_m_s2)
         self.disturbance_max_steer_step_rad = float(disturbance_max_steer_rate_rad_s) * self.dt_s
         self.disturbance_command_steps = int(disturbance_command_steps)
-        # the steady-command gate reads the two commands before the last; the comparison N - 1
+        # commands kept per row: the two before the last (the steady-command gate) and the N - 1 before
+        # the last that the comparison averages
         self._past_cmds_kept = max(2, self.disturbance_command_steps - 1)
         self._r_steer = float(r_steer)
         self.rollout = make_rollout(self.p, self.dt_s, integrator, substeps)
