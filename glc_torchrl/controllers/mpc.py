@@ -468,8 +468,7 @@ class MPCController(nn.Module):
         past, row.past_cmds = row.past_cmds, (row.past_cmds + (u_prev,))[-self._past_cmds_kept:]
         if row.last_pose is None or not (np.isfinite(pose).all() and math.isfinite(v) and math.isfinite(u_prev)):
             return
-        n_before = self.disturbance_command_steps - 1
-        if len(past) < max(2, n_before) or max(abs(u_prev - past[-1]), abs(past[-1] - past[-2])) \
+        if len(past) < self._past_cmds_kept or max(abs(u_prev - past[-1]), abs(past[-1] - past[-2])) \
                 > self.disturbance_max_steer_step_rad:
             return  # the wheels or the yaw still follow a change of the command
         v_mean = 0.5 * (v + row.last_speed)
@@ -479,7 +478,8 @@ class MPCController(nn.Module):
         if v_mean * abs(dtheta) / self.dt_s > self.disturbance_max_lat_accel_m_s2:
             return
         steer_seen = float(feedforward_steer(np.asarray(dtheta / (v_mean * self.dt_s)), wheelbase_m))
-        steer_cmd = (u_prev + sum(past[len(past) - n_before:])) / (n_before + 1)  # the commands it answers
+        n_before = self.disturbance_command_steps - 1  # the commands it answers: u_prev and these
+        steer_cmd = (u_prev + sum(past[len(past) - n_before:])) / self.disturbance_command_steps
         gain = min(1.0, self.dt_s / self.disturbance_tau_s)
         d = row.disturbance_rad + gain * (steer_seen - steer_cmd - row.disturbance_rad)
         row.disturbance_rad = float(np.clip(d, -self.disturbance_limit_rad, self.disturbance_limit_rad))
